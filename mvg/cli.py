@@ -1,0 +1,77 @@
+"""The ``mvg`` command line.
+
+Everything is built inside :func:`main`; importing this module does nothing. Each
+subcommand lives in :mod:`mvg.commands` as a module with ``add_arguments(parser)`` and
+``run(args) -> int``; the heavy imports (torch, pycolmap) happen inside ``run``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+# name -> (module under mvg.commands, one-line help). A static table, not discovery.
+_SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("demo", "run a guided network on a generated scene (or --scene DIR), fuse, save pictures"),
+    "synth": ("synth", "generate procedural synthetic scenes with exact depth (MVSNet layout)"),
+    "train": ("train", "train a (guided) MVS network"),
+    "eval": ("eval", "evaluate depth maps of a checkpoint on a dataset"),
+    "reconstruct": ("reconstruct", "depth for every view of a scene, fused into a coloured point cloud"),
+    "sfm": ("sfm", "turn photos (or a COLMAP model) into an mvg scene with SfM-point hints"),
+}
+
+log = logging.getLogger("mvg")
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from mvg.errors import MvgError
+
+    return (MvgError, ValueError, TypeError, FileNotFoundError, NotADirectoryError, PermissionError)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser, with every subcommand's arguments."""
+    parser = argparse.ArgumentParser(prog="mvg", description="Guided multi-view stereo.")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
+    parser.add_argument("--debug", action="store_true", help="show the full traceback of errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (module_name, help_text) in _SUBCOMMANDS.items():
+        module = importlib.import_module(f"mvg.commands.{module_name}")
+        sub_parser = sub.add_parser(name, help=help_text, description=help_text)
+        module.add_arguments(sub_parser)
+        sub_parser.set_defaults(_run=module.run)
+    return parser
+
+
+def _configure_logging(verbosity: int) -> None:
+    level = logging.WARNING if verbosity < 0 else (logging.INFO if verbosity == 0 else logging.DEBUG)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname).1s %(name)s: %(message)s"))
+    root = logging.getLogger("mvg")
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+    root.propagate = False
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``mvg`` command line with ``argv`` (default: ``sys.argv[1:]``); return the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(list(argv) if argv is not None else None)
+    _configure_logging(args.verbose)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        log.error("interrupted")
+        return 130
+    except _user_errors() as exc:
+        if args.debug:
+            raise
+        print(f"mvg {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

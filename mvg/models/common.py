@@ -1,0 +1,121 @@
+"""Depth regression, confidence, hypotheses and losses shared by the networks."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+import torch.nn.functional as F
+
+
+def uniform_hypotheses(depth_min: torch.Tensor, depth_max: torch.Tensor, num_depths: int) -> torch.Tensor:
+    """``num_depths`` planes ``depth_min + i (depth_max - depth_min) / num_depths``.
+
+    Args:
+        depth_min, depth_max: ``[B]``.
+
+    Returns:
+        ``[B, D]`` (``depth_max`` itself excluded, as in the MVSNet data loaders).
+    """
+    if num_depths < 1:
+        raise ValueError(f"num_depths: expected >= 1, got {num_depths}")
+    steps = torch.arange(num_depths, dtype=depth_min.dtype, device=depth_min.device)
+    interval = (depth_max - depth_min) / num_depths
+    return depth_min[:, None] + steps[None, :] * interval[:, None]
+
+
+def soft_argmin(probability: torch.Tensor, hypotheses: torch.Tensor) -> torch.Tensor:
+    """Expected depth ``sum_d p_d z_d``.
+
+    Args:
+        probability: ``[B, D, h, w]`` (sums to 1 over D).
+        hypotheses: ``[B, D, h, w]`` or ``[B, D]``.
+
+    Returns:
+        ``[B, h, w]``.
+    """
+    if hypotheses.dim() == 2:
+        hypotheses = hypotheses[:, :, None, None]
+    return (probability * hypotheses).sum(dim=1)
+
+
+def photometric_confidence(probability: torch.Tensor, window: int = 4) -> torch.Tensor:
+    """MVSNet's confidence: probability mass of the ``window`` hypotheses around the expected index.
+
+    Args:
+        probability: ``[B, D, h, w]``.
+
+    Returns:
+        ``[B, h, w]`` in [0, 1].
+    """
+    num_depths = probability.shape[1]
+    with torch.no_grad():
+        window = min(window, num_depths)
+        padded = F.pad(probability.unsqueeze(1), (0, 0, 0, 0, window // 2 - 1 + window % 2, window // 2))
+        mass = F.avg_pool3d(padded, (window, 1, 1), stride=1).squeeze(1) * window  # [B, D, h, w]
+        steps = torch.arange(num_depths, dtype=probability.dtype, device=probability.device)
+        index = (probability * steps[None, :, None, None]).sum(dim=1).long().clamp(0, num_depths - 1)
+        return torch.gather(mass, 1, index.unsqueeze(1)).squeeze(1)
+
+
+def upsample_map(values: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Bilinear resize of ``[B, h, w]`` maps to ``size``."""
+    if tuple(values.shape[-2:]) == tuple(size):
+        return values
+    return F.interpolate(values.unsqueeze(1), size=size, mode="bilinear", align_corners=False).squeeze(1)
+
+
+def masked_smooth_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Smooth-L1 (beta = 1) over valid pixels; 0 (with a gradient path) when none is valid.
+
+    Args:
+        pred, target: ``[B, h, w]``.
+        mask: ``[B, h, w]`` bool.
+    """
+    if pred.shape != target.shape or pred.shape != mask.shape:
+        raise ValueError(f"pred/target/mask: shapes differ: {list(pred.shape)}, {list(target.shape)}, {list(mask.shape)}")
+    mask = mask.bool()
+    if not bool(mask.any()):
+        return pred.sum() * 0.0
+    return F.smooth_l1_loss(pred[mask], target[mask].to(pred.dtype), beta=1.0)
+
+
+def stage_loss(
+    stage_depths: Mapping[str, torch.Tensor],
+    stages: Mapping[str, Mapping[str, torch.Tensor]],
+    weights: Mapping[str, float],
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Weighted sum of :func:`masked_smooth_l1` over stages.
+
+    Args:
+        stage_depths: ``{"4": [B, h, w], ...}`` predicted depths keyed by downscale factor.
+        stages: the batch's ``stages`` dict (``{"4": {"depth": [B, h, w], "mask": [B, h, w]}}``).
+        weights: ``{"4": 0.5, "2": 1.0, "1": 2.0}``.
+
+    Returns:
+        ``(loss, {"loss_stage4": ..., ...})``.
+    """
+    total: torch.Tensor | None = None
+    logs: dict[str, float] = {}
+    for key, weight in weights.items():
+        if key not in stage_depths or key not in stages:
+            raise KeyError(f"stage {key!r}: missing from the outputs or the batch's 'stages'")
+        pred = stage_depths[key]
+        target = stages[key]["depth"].to(pred.device)
+        mask = stages[key]["mask"].to(pred.device)
+        loss = masked_smooth_l1(pred, target, mask)
+        logs[f"loss_stage{key}"] = float(loss.detach())
+        total = weight * loss if total is None else total + weight * loss
+    assert total is not None, "weights must name at least one stage"
+    logs["loss"] = float(total.detach())
+    return total, logs
+
+
+__all__ = [
+    "masked_smooth_l1",
+    "photometric_confidence",
+    "soft_argmin",
+    "stage_loss",
+    "uniform_hypotheses",
+    "upsample_map",
+]

@@ -1,0 +1,38 @@
+"""Shared pytest fixtures: real-data locations, slow-test gating, device/dtype choices."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("MVG_SHARED_DATA", REPO_ROOT.parent / "shared" / "data"))
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--runslow", action="store_true", default=False, help="run tests marked slow")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if config.getoption("--runslow") or os.environ.get("MVG_SLOW") == "1":
+        return
+    skip_slow = pytest.mark.skip(reason="slow test: run with --runslow or MVG_SLOW=1")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip_slow)
+
+
+def shared_scene(name: str) -> Path:
+    """Path of ``../shared/data/<name>``; skips the test with a reason when it is absent."""
+    path = SHARED_DATA / name
+    if not path.is_dir():
+        pytest.skip(f"shared data {name!r} not found at {path} (set MVG_SHARED_DATA)")
+    return path
+
+
+@pytest.fixture
+def shared_data():
+    """Fixture form of :func:`shared_scene`: ``shared_data("dvmvs-hololens")``."""
+    return shared_scene
