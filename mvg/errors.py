@@ -20,7 +20,13 @@ class DataError(MvgError, ValueError):
     The message always names the file and the problem.
     """
 
-    def __init__(self, path: str | Path, problem: str) -> None:
+    def __init__(self, path: str | Path, problem: str | None = None) -> None:
+        if problem is None:
+            # Re-created from its message alone (torch DataLoader workers re-raise that way).
+            self.path: Path | None = None
+            self.problem = str(path)
+            super().__init__(self.problem)
+            return
         self.path = Path(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")

@@ -1,0 +1,249 @@
+"""Assembling the sample dict that both datasets return (see docs/architecture.md, ``mvg.data``).
+
+The datasets read a reference view and its sources into :class:`RawView` records at their native
+resolution; :func:`build_sample` brings them to the requested size, computes the stage pyramid,
+the depth hypotheses and the hints (in the DataLoader worker, through :mod:`mvg.hints`), and
+returns numpy-free tensors that ``torch.utils.data.default_collate`` batches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mvg.data.io import SparsePoints
+from mvg.data.transforms import ViewTransform, color_jitter, fit_transform, rasterize_points, resample_depth, resample_image, stage_pyramid
+from mvg.errors import DataError
+
+GUIDANCE_MODES = ("none", "g", "mvg", "fmvg")
+HINT_SOURCES = ("gt", "sfm")
+HINT_PATTERNS = ("uniform", "grid", "lines")
+
+#: Stream numbers of the per-sample random generators (``derive_seed(seed, epoch, index, stream)``).
+SOURCE_SAMPLING_STREAM = 1
+JITTER_STREAM = 2
+
+
+@dataclass(frozen=True)
+class HintOptions:
+    """How the ``hints`` of a sample are made.
+
+    Attributes:
+        guidance: "none" (zeros), "g" (the reference view's own hints), "mvg" (hints of all views
+            aggregated into the reference, :func:`mvg.hints.aggregate_hints`) or "fmvg" (the same
+            with ``filter="occlusion"``).
+        density: fraction of valid-depth pixels kept by :func:`mvg.hints.sample_hints` (source "gt").
+        pattern, noise, outliers: passed to :func:`mvg.hints.sample_hints`.
+        source: "gt" samples the ground-truth depth; "sfm" rasterises the scene's SfM points
+            (``hints/{id:08d}.npz``), and ``density``/``pattern``/``noise``/``outliers`` do not apply.
+        min_track, max_reproj_error: SfM points with a shorter track or a larger reprojection error
+            (pixels) are dropped (source "sfm").
+    """
+
+    guidance: str = "none"
+    density: float = 0.03
+    pattern: str = "uniform"
+    noise: float = 0.0
+    outliers: float = 0.0
+    source: str = "gt"
+    min_track: int = 2
+    max_reproj_error: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.guidance not in GUIDANCE_MODES:
+            raise ValueError(f"guidance: expected one of {GUIDANCE_MODES}, got {self.guidance!r}")
+        if self.source not in HINT_SOURCES:
+            raise ValueError(f"hint_source: expected one of {HINT_SOURCES}, got {self.source!r}")
+        if self.pattern not in HINT_PATTERNS:
+            raise ValueError(f"hint_pattern: expected one of {HINT_PATTERNS}, got {self.pattern!r}")
+        if not (0.0 <= self.density <= 1.0):
+            raise ValueError(f"density: expected a fraction in [0, 1], got {self.density}")
+        if not (self.noise >= 0.0):
+            raise ValueError(f"hint_noise: expected >= 0 (relative std), got {self.noise}")
+        if not (0.0 <= self.outliers <= 1.0):
+            raise ValueError(f"hint_outliers: expected a fraction in [0, 1], got {self.outliers}")
+        if self.min_track < 0:
+            raise ValueError(f"min_track: expected >= 0, got {self.min_track}")
+        if self.max_reproj_error is not None and not (self.max_reproj_error >= 0):
+            raise ValueError(f"max_reproj_error: expected >= 0 pixels or None, got {self.max_reproj_error}")
+
+    @property
+    def guided(self) -> bool:
+        return self.guidance != "none"
+
+    @property
+    def needs_all_views(self) -> bool:
+        return self.guidance in ("mvg", "fmvg")
+
+
+@dataclass
+class RawView:
+    """One view at its native resolution.
+
+    Attributes:
+        image: ``[h,w,3]`` uint8 RGB.
+        intrinsics: ``[3,3]`` float64 for the image's pixel grid.
+        cam_from_world: ``[4,4]`` float64.
+        depth: ``[h,w]`` float32 ground truth on the image grid (0 = invalid), or None.
+        points: SfM points of the view (pixel coordinates of the image), or None.
+        view_id: the view's id in its scene.
+        image_path: where the image came from (for error messages).
+    """
+
+    image: np.ndarray
+    intrinsics: np.ndarray
+    cam_from_world: np.ndarray
+    depth: np.ndarray | None
+    points: SparsePoints | None
+    view_id: int
+    image_path: Path
+
+
+def check_same_size(views: list[RawView]) -> tuple[int, int]:
+    """The common native ``(h, w)`` of the views' images and depths; DataError naming the odd file."""
+    height, width = views[0].image.shape[:2]
+    for view in views:
+        if view.image.shape[:2] != (height, width):
+            raise DataError(view.image_path, f"image is {view.image.shape[1]}x{view.image.shape[0]}, the reference view's is {width}x{height}")
+        if view.depth is not None and view.depth.shape != (height, width):
+            raise DataError(view.image_path, f"depth map is {view.depth.shape[1]}x{view.depth.shape[0]} but the image is {width}x{height}")
+    return height, width
+
+
+def _hint_maps(views: list[RawView], transform: ViewTransform, depths: list[np.ndarray | None], options: HintOptions) -> np.ndarray:
+    """Per-view input maps of the hint core ``[V',H,W]`` (V' = 1 for "g", V for "mvg"/"fmvg")."""
+    count = len(views) if options.needs_all_views else 1
+    maps = []
+    for view, depth in zip(views[:count], depths[:count]):
+        if options.source == "sfm":
+            if view.points is None:
+                maps.append(np.zeros((transform.height, transform.width), np.float32))
+                continue
+            points = view.points.select(min_track=options.min_track, max_reproj_error=options.max_reproj_error)
+            maps.append(rasterize_points(transform.points(points.uv), points.depth, transform.height, transform.width))
+        else:
+            if depth is None:
+                raise DataError(view.image_path, f"guidance {options.guidance!r} with hint_source 'gt' needs ground-truth depth for this view")
+            maps.append(depth)
+    return np.stack(maps)
+
+
+def make_hints(
+    views: list[RawView],
+    transform: ViewTransform,
+    depths: list[np.ndarray | None],
+    intrinsics: np.ndarray,
+    cam_from_world: np.ndarray,
+    options: HintOptions,
+    seed: int,
+    num_threads: int | None = None,
+) -> np.ndarray:
+    """The ``[1,H,W]`` float32 hint map of a sample (zeros for guidance "none").
+
+    Args:
+        depths: per view, the depth on the output grid or None.
+        intrinsics, cam_from_world: ``[V,3,3]``, ``[V,4,4]`` on the output grid.
+        seed: the per-sample seed (``derive_seed(seed, epoch, index)``); the core draws per view.
+        num_threads: threads of the hint core (None: its default; 1 inside DataLoader workers,
+            which are already parallel).
+    """
+    if not options.guided:
+        return np.zeros((1, transform.height, transform.width), np.float32)
+    from mvg import hints as hint_core
+
+    maps = _hint_maps(views, transform, depths, options)
+    if options.source == "gt":
+        maps = hint_core.sample_hints(
+            maps, options.density, seed=seed, pattern=options.pattern, noise=options.noise, outliers=options.outliers, num_threads=num_threads
+        )
+    if options.guidance == "g":
+        return np.ascontiguousarray(maps[:1], dtype=np.float32)
+    aggregated = hint_core.aggregate_hints(
+        maps,
+        np.ascontiguousarray(intrinsics, np.float64),
+        np.ascontiguousarray(cam_from_world, np.float64),
+        filter="occlusion" if options.guidance == "fmvg" else None,
+        num_threads=num_threads,
+    )
+    return np.ascontiguousarray(aggregated[None], dtype=np.float32)
+
+
+def depth_hypotheses(depth_min: float, depth_max: float, num_depths: int) -> torch.Tensor:
+    """``[D]`` float32 planes ``depth_min + i (depth_max - depth_min) / D`` (``depth_max`` excluded)."""
+    from mvg.models.common import uniform_hypotheses
+
+    bounds = torch.tensor([[depth_min], [depth_max]], dtype=torch.float64)
+    return uniform_hypotheses(bounds[0], bounds[1], num_depths)[0].to(torch.float32)
+
+
+def build_sample(
+    views: list[RawView],
+    *,
+    scene: str,
+    depth_range: tuple[float, float],
+    height: int | None,
+    width: int | None,
+    stride: int,
+    num_depths: int,
+    hints: HintOptions,
+    hint_seed: int,
+    jitter: float = 0.0,
+    jitter_rng: np.random.Generator | None = None,
+) -> dict[str, Any]:
+    """The sample dict of ``views`` (view 0 = reference) at ``height x width`` (None: native, cropped to ``stride``).
+
+    Returns a dict with ``images [V,3,H,W]``, ``intrinsics [V,3,3]``, ``cam_from_world [V,4,4]``,
+    ``depth [H,W]``, ``mask [H,W]``, ``depth_values [D]``, ``depth_min``, ``depth_max``,
+    ``hints [1,H,W]``, ``stages``, ``view_ids [V]`` and ``scene`` (see docs/architecture.md).
+    """
+    native_h, native_w = check_same_size(views)
+    transform = fit_transform(native_h, native_w, height, width, stride)
+    depth_min, depth_max = depth_range
+    if not (np.isfinite(depth_min) and np.isfinite(depth_max) and 0 < depth_min < depth_max):
+        raise ValueError(f"depth_range: expected 0 < min < max, got ({depth_min}, {depth_max})")
+    images = np.stack([resample_image(v.image, transform) for v in views]).astype(np.float32) / 255.0
+    if jitter > 0:
+        if jitter_rng is None:
+            raise ValueError("jitter_rng: required when jitter > 0")
+        images = color_jitter(images, jitter_rng, jitter)
+    intrinsics = np.stack([transform.intrinsics(v.intrinsics) for v in views])
+    cam_from_world = np.stack([v.cam_from_world for v in views])
+    need = len(views) if hints.guided and hints.needs_all_views and hints.source == "gt" else 1
+    depths = [resample_depth(v.depth, transform) if (v.depth is not None and k < need) else None for k, v in enumerate(views)]
+    ref_depth = depths[0] if depths[0] is not None else np.zeros((transform.height, transform.width), np.float32)
+    from torch.utils.data import get_worker_info
+
+    threads = 1 if get_worker_info() is not None else None
+    hint_map = make_hints(views, transform, depths, intrinsics, cam_from_world, hints, hint_seed, threads)
+    stages = stage_pyramid(intrinsics.astype(np.float32), ref_depth)
+    return {
+        "images": torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))),
+        "intrinsics": torch.from_numpy(intrinsics.astype(np.float32)),
+        "cam_from_world": torch.from_numpy(cam_from_world.astype(np.float32)),
+        "depth": torch.from_numpy(ref_depth),
+        "mask": torch.from_numpy(ref_depth > 0),
+        "depth_values": depth_hypotheses(depth_min, depth_max, num_depths),
+        "depth_min": torch.tensor(depth_min, dtype=torch.float32),
+        "depth_max": torch.tensor(depth_max, dtype=torch.float32),
+        "hints": torch.from_numpy(hint_map),
+        "stages": {key: {name: torch.from_numpy(value) for name, value in stage.items()} for key, stage in stages.items()},
+        "view_ids": torch.tensor([v.view_id for v in views], dtype=torch.int64),
+        "scene": scene,
+    }
+
+
+__all__ = [
+    "GUIDANCE_MODES",
+    "HINT_PATTERNS",
+    "HINT_SOURCES",
+    "HintOptions",
+    "RawView",
+    "build_sample",
+    "check_same_size",
+    "depth_hypotheses",
+    "make_hints",
+]

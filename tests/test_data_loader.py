@@ -1,0 +1,117 @@
+"""Hints made inside DataLoader workers by the Rust core: wiring against mvg.hints called directly,
+determinism across runs, workers and epochs, fixed evaluation hints, and real data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader, Subset
+
+from mvg import hints as hint_core
+from mvg.data import MVSDataset, RGBDSequenceDataset, io, synth
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    path = tmp_path_factory.mktemp("loader")
+    synth.write_synth_dataset(path, num_scenes=3, num_views=4, height=48, width=64, seed=7)
+    return path
+
+
+def _all_hints(dataset, workers: int) -> torch.Tensor:
+    loader = DataLoader(dataset, batch_size=2, shuffle=False, num_workers=workers)
+    return torch.cat([batch["hints"] for batch in loader])
+
+
+def _expected(root, ds, index, guidance, epoch=0):
+    """The sample's hints computed here with mvg.hints on the scene files (no resize at 48x64)."""
+    ref = ds.samples[index]
+    scene_dir = root / ds.scenes[ref.scene].name
+    ids = [ref.ref, *ref.sources[: ds.num_views - 1]]
+    depths = np.stack([io.read_pfm(scene_dir / "depths" / f"{v:08d}.pfm") for v in ids])
+    cams = [io.read_cam_file(scene_dir / "cams" / f"{v:08d}_cam.txt") for v in ids]
+    seed = hint_core.derive_seed(ds.seed, epoch, index)
+    if guidance == "g":
+        return hint_core.sample_hints(depths[:1], ds.hint_options.density, seed=seed)[0]
+    sampled = hint_core.sample_hints(depths, ds.hint_options.density, seed=seed)
+    return hint_core.aggregate_hints(
+        sampled,
+        np.stack([c.intrinsics for c in cams]),
+        np.stack([c.cam_from_world for c in cams]),
+        filter="occlusion" if guidance == "fmvg" else None,
+    )
+
+
+@pytest.mark.parametrize("guidance", ["g", "mvg", "fmvg"])
+def test_hints_are_those_of_the_core(root, guidance):
+    ds = MVSDataset(root, guidance=guidance, density=0.1, num_views=3, stride=16, seed=5)
+    for index in (0, 7):
+        hints = ds[index]["hints"][0].numpy()
+        np.testing.assert_array_equal(hints, _expected(root, ds, index, guidance))
+        assert np.count_nonzero(hints) > 50
+    sample = ds[3]
+    on = sample["hints"][0] > 0
+    if guidance == "g":  # the reference's own GT depth, ~density of its valid pixels
+        assert torch.equal(sample["hints"][0][on], sample["depth"][on])
+        assert 0.07 < on.sum().item() / sample["mask"].sum().item() < 0.13
+
+
+def test_fmvg_in_two_workers_is_deterministic(root):
+    ds = MVSDataset(root, guidance="fmvg", density=0.1, num_views=3, stride=16, seed=1)
+    assert len(ds) == 12
+    in_workers = _all_hints(ds, 2)
+    assert torch.equal(in_workers, _all_hints(ds, 2))  # across runs
+    assert torch.equal(in_workers, _all_hints(ds, 0))  # across worker counts (and the main process)
+    assert all(int((h > 0).sum()) > 50 for h in in_workers)
+    mvg = _all_hints(MVSDataset(root, guidance="mvg", density=0.1, num_views=3, stride=16, seed=1), 2)
+    kept = in_workers > 0
+    assert torch.equal(in_workers[kept], mvg[kept])  # the filter only removes hints
+    assert int(kept.sum()) < int((mvg > 0).sum())
+    ds.set_epoch(1)
+    epoch1 = _all_hints(ds, 2)
+    assert not torch.equal(epoch1, in_workers)
+    np.testing.assert_array_equal(epoch1[5, 0].numpy(), _expected(root, ds, 5, "fmvg", epoch=1))
+
+
+def test_fixed_hints_ignore_the_epoch(root):
+    ds = MVSDataset(root, guidance="mvg", density=0.05, num_views=3, stride=16, fixed_hints=True)
+    first = _all_hints(ds, 2)
+    ds.set_epoch(3)
+    assert torch.equal(first, _all_hints(ds, 2))
+    test = MVSDataset(root, split="test", guidance="mvg", density=0.05, num_views=3, stride=16)
+    assert test.fixed_hints
+    other_seed = MVSDataset(root, guidance="mvg", density=0.05, num_views=3, stride=16, fixed_hints=True, seed=9)
+    assert not torch.equal(first, _all_hints(other_seed, 0))
+
+
+def test_hint_options_pass_through(root):
+    base = {"guidance": "g", "density": 0.2, "num_views": 2, "stride": 16}
+    grid = MVSDataset(root, hint_pattern="grid", **base)[0]["hints"][0].numpy()
+    np.testing.assert_array_equal(grid, hint_core.sample_hints(
+        io.read_pfm(root / "scene_000" / "depths" / "00000000.pfm")[None], 0.2, seed=hint_core.derive_seed(0, 0, 0), pattern="grid")[0])  # fmt: skip
+    clean = MVSDataset(root, **base)[0]["hints"][0]
+    noisy = MVSDataset(root, hint_noise=0.05, **base)[0]["hints"][0]
+    on = clean > 0
+    assert torch.equal(on, noisy > 0)
+    ratio = (noisy[on] / clean[on] - 1).abs().median().item()
+    assert 0.01 < ratio < 0.1  # relative Gaussian noise of std 5 %
+    outliers = MVSDataset(root, hint_outliers=0.3, **base)[0]["hints"][0]
+    changed = (outliers[on] - clean[on]).abs() > 1e-6
+    assert 0.15 < changed.float().mean().item() < 0.45
+
+
+def test_real_hololens_fmvg_in_workers(shared_data):
+    ds = RGBDSequenceDataset(
+        shared_data("dvmvs-hololens"), poses="world_from_cam", guidance="fmvg", density=0.03, num_views=4,
+        keyframes="keyframes/keyframe+hololens-dataset+000+nmeas+3", height=192, width=256,
+    )  # fmt: skip
+    subset = Subset(ds, [0, 30, 60, 90])
+    batches = list(DataLoader(subset, batch_size=2, num_workers=2))
+    hints = torch.cat([b["hints"][:, 0] for b in batches])
+    depth = torch.cat([b["depth"] for b in batches])
+    assert torch.equal(hints, torch.stack([ds[i]["hints"][0] for i in (0, 30, 60, 90)]))
+    on = (hints > 0) & (depth > 0)
+    rel = ((hints[on] - depth[on]).abs() / depth[on]).numpy()
+    assert (hints > 0).float().mean() > 0.02  # more than the reference view alone gives
+    assert np.mean(rel < 0.02) > 0.9  # filtered multi-view hints agree with the reference sensor depth
