@@ -32,6 +32,19 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return (MvgError, ValueError, TypeError, FileNotFoundError, NotADirectoryError, PermissionError)
 
 
+def _one_line(exc: BaseException) -> str:
+    """The error's message on one line.
+
+    An error raised in a DataLoader worker is re-raised by torch with the worker's traceback in
+    its message; its last line is the original ``Type: message``.
+    """
+    lines = [line for line in str(exc).strip().splitlines() if line.strip()]
+    if len(lines) > 1 and lines[0].startswith("Caught "):
+        last = lines[-1]
+        return last.split(": ", 1)[1] if ": " in last else last
+    return " ".join(line.strip() for line in lines) or type(exc).__name__
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser, with every subcommand's arguments."""
     parser = argparse.ArgumentParser(prog="mvg", description="Guided multi-view stereo.")
@@ -69,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except _user_errors() as exc:
         if args.debug:
             raise
-        print(f"mvg {args.command}: error: {exc}", file=sys.stderr)
+        print(f"mvg {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
 
 
