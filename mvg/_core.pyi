@@ -1,0 +1,50 @@
+"""Type stubs of the Rust extension ``mvg._core`` (PyO3 binding of ``rust/mvg-core``).
+
+Private: only :mod:`mvg.hints` calls it, after converting and checking the arguments. Maps are
+C-contiguous float32, cameras C-contiguous float64; errors are ``ValueError``.
+"""
+
+from typing import TypedDict
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+class FilterSettings(TypedDict):
+    window: int
+    min_depth_gap: float
+    relative_depth_gap: float
+    rounding_ratio: float
+    support: bool
+    support_relative_gap: float
+
+def sample_hints(
+    depth: npt.NDArray[np.float32],  # [B, V, H, W]
+    density: float,
+    seed: int,
+    pattern: str,
+    noise: float,
+    outliers: float,
+    num_threads: int | None,
+) -> npt.NDArray[np.float32]: ...  # [B, V, H, W]
+def aggregate_hints(
+    hints: npt.NDArray[np.float32],  # [B, V, H, W]
+    intrinsics: npt.NDArray[np.float64],  # [B, V, 3, 3]
+    cam_from_world: npt.NDArray[np.float64],  # [B, V, 4, 4]
+    compat: str | None,
+    filter: FilterSettings | None,
+    return_source: bool,
+    num_threads: int | None,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int32] | None]: ...  # [B, H, W] each
+def filter_hints(
+    hints: npt.NDArray[np.float32],  # [B, H, W]
+    source: npt.NDArray[np.int32] | None,  # [B, H, W]
+    intrinsics: npt.NDArray[np.float64],  # [B, V, 3, 3]
+    cam_from_world: npt.NDArray[np.float64] | None,  # [B, V, 4, 4]
+    compat: str | None,
+    filter: FilterSettings,
+    return_source: bool,
+    num_threads: int | None,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int32] | None]: ...
+def derive_seed(seed: int, indices: list[int]) -> int: ...

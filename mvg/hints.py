@@ -1,0 +1,486 @@
+"""Sparse depth hints: sampling, multi-view aggregation and occlusion filtering.
+
+The work is done by the Rust core (``mvg._core``); this module is its only importer. It
+accepts numpy arrays and torch tensors, with or without a leading batch dimension, converts
+them once to C-contiguous float32 (maps) or float64 (cameras), checks shapes and arguments,
+and returns the same kind as the main input, on the same device, in float32.
+
+Conventions (see ``docs/architecture.md``): view 0 is the reference; ``intrinsics`` are pixel
+intrinsics with pixel centres at integer coordinates; ``cam_from_world`` maps world points to
+camera coordinates. A depth that is finite and ``> 0`` is a hint; 0, negative, NaN or inf
+means "no hint" (outputs use 0).
+
+Typical use::
+
+    seed = derive_seed(base_seed, epoch, index)
+    hints = sample_hints(depth, 0.03, seed=seed)                      # [V,H,W]
+    ref = aggregate_hints(hints, intrinsics, cam_from_world, filter="occlusion")  # [H,W]
+"""
+
+from __future__ import annotations
+
+import logging
+import numbers
+import sys
+from typing import Any
+
+import numpy as np
+
+from mvg import _core
+
+__all__ = [
+    "aggregate_hints",
+    "derive_seed",
+    "filter_hints",
+    "hints_density",
+    "sample_hints",
+]
+
+logger = logging.getLogger(__name__)
+
+_U64 = 1 << 64
+PATTERNS = ("uniform", "grid", "lines")
+#: Relative depth gap of the clean occlusion filter when no gap is given (2 % of the depth).
+DEFAULT_RELATIVE_DEPTH_GAP = 0.02
+#: Zhao's epsilon in raw depth units, as in the authors' code (``compat="reference"``).
+REFERENCE_DEPTH_GAP = 3.0
+#: Threshold of the clean filter's rounding test (see ``mvg_core::filter``): 1 removes a hint
+#: when rounding moved it past a neighbour of different depth along the rounding shift.
+#: Checked on the ICL-NUIM and HoloLens data with ``bench/hint_quality.py``.
+ROUNDING_RATIO = 1.0
+
+
+# ----------------------------------------------------------------------------- conversions
+
+
+def _torch_tensor_type() -> Any:
+    """``torch.Tensor`` when torch is already imported, else None (never imports torch)."""
+    torch = sys.modules.get("torch")
+    return getattr(torch, "Tensor", None)
+
+
+def _is_tensor(x: Any) -> bool:
+    tensor = _torch_tensor_type()
+    return tensor is not None and isinstance(x, tensor)
+
+
+def _to_numpy(x: Any, name: str, dtype: type) -> np.ndarray:
+    """``x`` (array-like or torch tensor) as a C-contiguous array of ``dtype``; copies only
+    when the dtype, layout or device requires it."""
+    if _is_tensor(x):
+        t = x.detach()
+        if t.dtype in (_torch_dtype("float16"), _torch_dtype("bfloat16")):
+            t = t.float()  # numpy has no bfloat16; float32 holds both exactly
+        x = t.cpu().numpy()
+    try:
+        arr = np.asarray(x)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name}: expected an array or tensor, got {type(x).__name__}") from exc
+    if arr.dtype == np.bool_ or not (
+        np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
+    ):
+        raise TypeError(
+            f"{name}: expected a real floating-point or integer array, got dtype {arr.dtype}"
+        )
+    return np.ascontiguousarray(arr, dtype=dtype)
+
+
+def _torch_dtype(name: str) -> Any:
+    return getattr(sys.modules["torch"], name)
+
+
+def _like(out: np.ndarray, template: Any) -> Any:
+    """``out`` as the kind of ``template``: a torch tensor on its device, or the numpy array."""
+    if _is_tensor(template):
+        torch = sys.modules["torch"]
+        return torch.from_numpy(out).to(template.device)
+    return out
+
+
+def _shape_str(shape: tuple[int, ...]) -> str:
+    return "[" + ", ".join(str(s) for s in shape) + "]"
+
+
+# ----------------------------------------------------------------------------- argument checks
+
+
+def _check_fraction(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name}: expected a number in [0, 1], got {type(value).__name__}")
+    value = float(value)
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name}: expected a number in [0, 1], got {value}")
+    return value
+
+
+def _check_nonnegative(name: str, value: Any, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name}: expected {what}, got {type(value).__name__}")
+    value = float(value)
+    if not (np.isfinite(value) and value >= 0.0):
+        raise ValueError(f"{name}: expected {what}, got {value}")
+    return value
+
+
+def _check_u64(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name}: expected an integer in [0, 2**64), got {type(value).__name__}")
+    value = int(value)
+    if not 0 <= value < _U64:
+        raise ValueError(f"{name}: expected an integer in [0, 2**64), got {value}")
+    return value
+
+
+def _check_threads(num_threads: Any) -> int | None:
+    if num_threads is None:
+        return None
+    if isinstance(num_threads, bool) or not isinstance(num_threads, numbers.Integral):
+        raise TypeError(
+            f"num_threads: expected a positive integer or None, got {type(num_threads).__name__}"
+        )
+    if int(num_threads) < 1:
+        raise ValueError(f"num_threads: expected a positive integer or None, got {num_threads}")
+    return int(num_threads)
+
+
+def _check_window(window: Any) -> int:
+    if isinstance(window, bool) or not isinstance(window, numbers.Integral):
+        raise TypeError(f"window: expected an odd positive integer, got {type(window).__name__}")
+    window = int(window)
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"window: expected an odd positive integer (e.g. 7), got {window}")
+    return window
+
+
+def _check_choice(name: str, value: Any, choices: tuple[Any, ...]) -> Any:
+    if value not in choices:
+        raise ValueError(f"{name}: expected one of {choices!r}, got {value!r}")
+    return value
+
+
+def _filter_settings(
+    compat: str | None, window: Any, min_depth_gap: Any, relative_depth_gap: Any
+) -> dict[str, Any]:
+    """The filter settings the core expects, with the defaults of each mode."""
+    window = _check_window(window)
+    if min_depth_gap is not None:
+        min_depth_gap = _check_nonnegative(
+            "min_depth_gap", min_depth_gap, "a finite depth gap >= 0 in depth units"
+        )
+    if relative_depth_gap is not None:
+        relative_depth_gap = _check_nonnegative(
+            "relative_depth_gap", relative_depth_gap, "a fraction of depth in [0, 1)"
+        )
+        if relative_depth_gap >= 1.0:
+            raise ValueError(
+                f"relative_depth_gap: expected a fraction of depth in [0, 1), got {relative_depth_gap}"
+            )
+    if compat == "reference":
+        if relative_depth_gap is not None:
+            raise ValueError(
+                "relative_depth_gap: compat='reference' uses the authors' absolute gap only; "
+                "pass min_depth_gap (default 3.0 raw depth units) instead"
+            )
+        return {
+            "window": window,
+            "min_depth_gap": REFERENCE_DEPTH_GAP if min_depth_gap is None else min_depth_gap,
+            "relative_depth_gap": 0.0,
+            "rounding_ratio": float("inf"),
+            "support": False,
+            "support_relative_gap": 0.0,
+        }
+    if min_depth_gap is None and relative_depth_gap is None:
+        relative_depth_gap = DEFAULT_RELATIVE_DEPTH_GAP
+    relative = 0.0 if relative_depth_gap is None else relative_depth_gap
+    return {
+        "window": window,
+        "min_depth_gap": 0.0 if min_depth_gap is None else min_depth_gap,
+        "relative_depth_gap": relative,
+        "rounding_ratio": ROUNDING_RATIO,
+        "support": True,
+        "support_relative_gap": relative,
+    }
+
+
+def _views_stack(x: np.ndarray, name: str) -> tuple[np.ndarray, tuple[int, ...]]:
+    """``[..,V,H,W]`` (or ``[H,W]``) as ``[B,V,H,W]``, with the leading shape to restore."""
+    if x.ndim == 2:
+        return x[None, None], ()
+    if x.ndim == 3:
+        return x[None], (x.shape[0],)
+    if x.ndim == 4:
+        return x, x.shape[:2]
+    raise ValueError(
+        f"{name}: expected shape [H, W], [V, H, W] or [B, V, H, W], got {_shape_str(x.shape)}"
+    )
+
+
+def _cameras(
+    x: Any, name: str, lead: tuple[int, ...], size: int, what: str
+) -> np.ndarray:
+    """Camera matrices ``[*lead, size, size]`` as float64 ``[B, V, size, size]``."""
+    arr = _to_numpy(x, name, np.float64)
+    expected = (*lead, size, size)
+    if arr.shape != expected:
+        raise ValueError(
+            f"{name}: expected {what} of shape {_shape_str(expected)}, got {_shape_str(arr.shape)}"
+        )
+    return arr.reshape(-1, lead[-1], size, size)
+
+
+# ----------------------------------------------------------------------------- public API
+
+
+def derive_seed(seed: int, *indices: int) -> int:
+    """A stable 64-bit seed for ``(seed, *indices)`` (SplitMix64 mixing).
+
+    ``derive_seed(seed, epoch, index)`` gives each sample of each epoch its own stream; the
+    core then draws view ``v`` of batch entry ``b`` from ``derive_seed(seed, b, v)``. All
+    arguments are integers in ``[0, 2**64)``.
+    """
+    seed = _check_u64("seed", seed)
+    checked = [_check_u64(f"indices[{i}]", v) for i, v in enumerate(indices)]
+    return int(_core.derive_seed(seed, checked))
+
+
+def sample_hints(
+    depth: Any,
+    density: float,
+    *,
+    seed: int,
+    pattern: str = "uniform",
+    noise: float = 0.0,
+    outliers: float = 0.0,
+    num_threads: int | None = None,
+) -> Any:
+    """Samples sparse hints from dense depth maps.
+
+    Args:
+        depth: ``[H,W]``, ``[V,H,W]`` or ``[B,V,H,W]`` depth (numpy or torch); values that are
+            not finite and positive are never kept.
+        density: fraction of pixels to keep, in ``[0, 1]``. ``"uniform"`` keeps each valid
+            pixel with this probability; ``"grid"`` keeps a regular lattice of step
+            ``1/sqrt(density)`` (ToF-like); ``"lines"`` keeps horizontal scan lines
+            ``sqrt(8/density)`` rows apart, sampled 8 times more densely along the line
+            (LiDAR-like). Grid and lines keep only the valid pixels of the lattice.
+        seed: integer in ``[0, 2**64)``. Results depend only on ``(seed, batch index, view
+            index)``, not on the thread count.
+        noise: relative standard deviation of Gaussian noise, ``d * (1 + noise * N(0,1))``; a
+            hint pushed to ``<= 0`` is dropped.
+        outliers: fraction of kept hints replaced by a depth drawn uniformly between the
+            view's smallest and largest valid depth.
+        num_threads: worker threads (None: all cores; 1: serial).
+
+    Returns:
+        Hints with the shape of ``depth``, float32, 0 where there is no hint.
+    """
+    density = _check_fraction("density", density)
+    seed = _check_u64("seed", seed)
+    pattern = _check_choice("pattern", pattern, PATTERNS)
+    noise = _check_nonnegative("noise", noise, "a finite relative standard deviation >= 0")
+    outliers = _check_fraction("outliers", outliers)
+    num_threads = _check_threads(num_threads)
+    arr = _to_numpy(depth, "depth", np.float32)
+    stack, _ = _views_stack(arr, "depth")
+    out = _core.sample_hints(stack, density, seed, pattern, noise, outliers, num_threads)
+    return _like(out.reshape(arr.shape), depth)
+
+
+def aggregate_hints(
+    hints: Any,
+    intrinsics: Any,
+    cam_from_world: Any,
+    *,
+    filter: str | None = None,
+    window: int = 7,
+    min_depth_gap: float | None = None,
+    relative_depth_gap: float | None = None,
+    compat: str | None = None,
+    num_threads: int | None = None,
+    return_source: bool = False,
+) -> Any:
+    """Reprojects every view's hints into the reference view (view 0).
+
+    Each source hint ``d`` at pixel ``q`` becomes the 3-D point ``d K_v^-1 q`` in camera ``v``,
+    goes to world and then to the reference camera; its value is the depth there, at the
+    nearest pixel (round half to even). Points behind the reference camera or outside its
+    image are dropped; among projected hints on one pixel the nearest wins; the reference's
+    own hints always win. Camera math is f64, and the result does not depend on threads.
+
+    Args:
+        hints: ``[V,H,W]`` or ``[B,V,H,W]`` per-view hints (numpy or torch).
+        intrinsics: ``[..,V,3,3]`` pixel intrinsics.
+        cam_from_world: ``[..,V,4,4]`` rigid world-to-camera poses.
+        filter: None, or ``"occlusion"`` to remove hints occluded in the reference view (see
+            :func:`filter_hints` for the tests and parameters).
+        window: odd side of the filter's neighbourhood.
+        min_depth_gap: absolute depth gap in depth units. Clean mode default: none.
+            ``compat="reference"`` default: 3.0 (the authors' epsilon).
+        relative_depth_gap: depth gap as a fraction of the farther depth (clean mode). When
+            neither gap is given it is 2 %, which works in any scene unit; when both are
+            given the larger applies.
+        compat: None, or ``"reference"`` to reproduce the authors' implementation: projected
+            points are clamped onto the image border, the last writer in row-major order wins
+            within a view, later views overwrite earlier ones and the reference's own hints,
+            non-hint source pixels erase the pixel of their epipole, and the filter is their
+            7x7 Zhao test (KITTI extrinsics, epsilon in raw depth units, thresholds 0.1/0.01).
+            Camera math stays f64, so values can differ from their float32 ones in the last bit.
+        num_threads: worker threads (None: all cores; 1: serial).
+        return_source: also return the view index of every hint (``-1`` none, 0 reference).
+
+    Returns:
+        ``[..,H,W]`` float32 hints of the reference view, and with ``return_source`` a tuple
+        ``(hints, source)`` with ``source`` ``[..,H,W]`` int32.
+    """
+    compat = _check_choice("compat", compat, (None, "reference"))
+    filter = _check_choice("filter", filter, (None, "occlusion"))
+    settings = _filter_settings(compat, window, min_depth_gap, relative_depth_gap)
+    num_threads = _check_threads(num_threads)
+    arr = _to_numpy(hints, "hints", np.float32)
+    if arr.ndim not in (3, 4):
+        raise ValueError(
+            f"hints: expected shape [V, H, W] or [B, V, H, W], got {_shape_str(arr.shape)}"
+        )
+    if arr.shape[-3] == 0:
+        raise ValueError(
+            f"hints: expected at least one view (V >= 1, view 0 is the reference), got shape "
+            f"{_shape_str(arr.shape)}"
+        )
+    stack, _ = _views_stack(arr, "hints")
+    lead = arr.shape[:-2]
+    k = _cameras(intrinsics, "intrinsics", lead, 3, "pixel intrinsics")
+    e = _cameras(cam_from_world, "cam_from_world", lead, 4, "world-to-camera poses")
+    depth, source = _core.aggregate_hints(
+        stack, k, e, compat, settings if filter else None, bool(return_source), num_threads
+    )
+    out_shape = arr.shape[:-3] + arr.shape[-2:]
+    out = _like(depth.reshape(out_shape), hints)
+    if return_source:
+        return out, _like(source.reshape(out_shape), hints)
+    return out
+
+
+def filter_hints(
+    hints: Any,
+    intrinsics: Any,
+    cam_from_world: Any = None,
+    *,
+    source: Any = None,
+    window: int = 7,
+    min_depth_gap: float | None = None,
+    relative_depth_gap: float | None = None,
+    compat: str | None = None,
+    num_threads: int | None = None,
+    return_source: bool = False,
+) -> Any:
+    """Removes hints of an aggregated reference map that the reference camera cannot see.
+
+    Clean mode (after Zhao et al., as the paper intends), on each hint ``p`` measured by a
+    source camera (the reference's own hints are never removed). Two depths differ when they
+    are farther apart than the gap (see :func:`aggregate_hints`); neighbours are the hints in
+    the ``window x window`` box around ``p``.
+
+    1. Angle test: ``p`` is removed when a nearer neighbour ``q`` lies on the other side of it
+       in the reference image (column or row) than in azimuth or elevation about the centre
+       of the camera that measured ``p``.
+    2. Rounding test: removed when rounding to the pixel moved ``p`` past a neighbour of
+       different depth (measured along the rounding shift): a point pushed over a depth
+       edge. It needs the sub-pixel positions that only :func:`aggregate_hints` knows, so it
+       runs there (``filter="occlusion"``) and not on a map passed here.
+    3. Support test: removed when the window holds reference hints and none agrees with
+       ``p``, or holds no reference hint but hints of other source views and none agrees.
+
+    ``compat="reference"`` runs the authors' variant instead (see :func:`aggregate_hints`),
+    which needs only the reference intrinsics and may remove any hint.
+
+    Args:
+        hints: ``[H,W]`` or ``[B,H,W]`` aggregated hints.
+        intrinsics: ``[..,V,3,3]`` (clean) or ``[..,3,3]`` / ``[..,V,3,3]`` (reference; view 0
+            is used).
+        cam_from_world: ``[..,V,4,4]`` (clean mode only).
+        source: ``[..,H,W]`` integer view index of each hint, as returned by
+            ``aggregate_hints(..., return_source=True)`` (clean mode; optional in reference
+            mode, where it is only passed through).
+        window, min_depth_gap, relative_depth_gap, compat, num_threads, return_source: as in
+            :func:`aggregate_hints`.
+
+    Returns:
+        Filtered ``[..,H,W]`` float32 hints, and with ``return_source`` ``(hints, source)``.
+    """
+    compat = _check_choice("compat", compat, (None, "reference"))
+    settings = _filter_settings(compat, window, min_depth_gap, relative_depth_gap)
+    num_threads = _check_threads(num_threads)
+    arr = _to_numpy(hints, "hints", np.float32)
+    if arr.ndim not in (2, 3):
+        raise ValueError(f"hints: expected shape [H, W] or [B, H, W], got {_shape_str(arr.shape)}")
+    lead = arr.shape[:-2]
+    stack = arr.reshape(-1, *arr.shape[-2:])
+    k_arr = _to_numpy(intrinsics, "intrinsics", np.float64)
+    if compat == "reference" and k_arr.shape == (*lead, 3, 3):
+        k_arr = k_arr[..., None, :, :]
+    if k_arr.ndim != len(lead) + 3 or k_arr.shape[: len(lead)] != lead or k_arr.shape[-2:] != (3, 3):
+        expected = f"{_shape_str((*lead, 'V', 3, 3))}" if compat is None else (
+            f"{_shape_str((*lead, 3, 3))} or {_shape_str((*lead, 'V', 3, 3))}"
+        )
+        raise ValueError(
+            f"intrinsics: expected pixel intrinsics of shape {expected}, got "
+            f"{_shape_str(k_arr.shape)}"
+        )
+    views = k_arr.shape[-3]
+    if views == 0:
+        raise ValueError("intrinsics: expected at least one view (V >= 1), got V = 0")
+    k = np.ascontiguousarray(k_arr.reshape(-1, views, 3, 3))
+    src = None
+    if source is not None:
+        src_arr = _to_numpy(source, "source", np.int64)
+        if src_arr.shape != arr.shape:
+            raise ValueError(
+                f"source: expected shape {_shape_str(arr.shape)} (that of hints), got "
+                f"{_shape_str(src_arr.shape)}"
+            )
+        if src_arr.size and (src_arr.min() < -1 or src_arr.max() >= views):
+            raise ValueError(f"source: expected view indices in [-1, {views}), got values "
+                             f"in [{src_arr.min()}, {src_arr.max()}]")
+        src = np.ascontiguousarray(src_arr.reshape(stack.shape), dtype=np.int32)
+    e = None
+    if compat is None:
+        if cam_from_world is None:
+            raise ValueError(
+                "cam_from_world: the clean filter needs the poses of every view; "
+                "pass compat='reference' for the authors' filter, which needs none"
+            )
+        if src is None:
+            raise ValueError(
+                "source: the clean filter needs the view index of every hint "
+                "(aggregate_hints(..., return_source=True))"
+            )
+        e = _cameras(cam_from_world, "cam_from_world", (*lead, views), 4, "world-to-camera poses")
+    depth, out_source = _core.filter_hints(
+        stack, src, k, e, compat, settings, bool(return_source), num_threads
+    )
+    out = _like(depth.reshape(arr.shape), hints)
+    if return_source:
+        return out, _like(out_source.reshape(arr.shape), hints)
+    return out
+
+
+def hints_density(hints: Any) -> Any:
+    """Fraction of pixels holding a hint (finite and ``> 0``) in each ``[H,W]`` map.
+
+    Args:
+        hints: ``[..,H,W]`` (numpy or torch).
+
+    Returns:
+        ``[..]`` float densities (a Python float for a single map; a float32 tensor on the
+        input's device for torch input).
+    """
+    arr = _to_numpy(hints, "hints", np.float32)
+    if arr.ndim < 2:
+        raise ValueError(f"hints: expected shape [..., H, W], got {_shape_str(arr.shape)}")
+    if arr.shape[-1] * arr.shape[-2] == 0:
+        raise ValueError(f"hints: expected a non-empty image, got shape {_shape_str(arr.shape)}")
+    valid = np.isfinite(arr) & (arr > 0)
+    density = valid.mean(axis=(-2, -1))
+    if _is_tensor(hints):
+        return _like(np.ascontiguousarray(density, dtype=np.float32), hints)
+    return float(density) if density.ndim == 0 else density

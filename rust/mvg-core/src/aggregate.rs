@@ -1,0 +1,263 @@
+//! Multi-view aggregation: every source view's hints are reprojected into the reference view.
+//!
+//! Clean mode (the default): points behind the reference camera or outside its image are
+//! dropped; among projected hints on one pixel the nearest wins (ties: lower view, then
+//! row-major order), and the reference's own hints always win. Per-view hit lists are built
+//! in parallel and merged with an order-independent minimum, so the result does not depend
+//! on scheduling.
+//!
+//! Reference mode reproduces the authors' implementation: border clamping, last writer wins in
+//! row-major order within a view, later views overwrite earlier ones and the reference's hints,
+//! and non-hint source pixels all land on the source's epipole, erasing what a hint wrote there.
+
+use rayon::prelude::*;
+
+use crate::camera::{cameras_from_slices, round_pixel, Camera, Projector};
+use crate::dims::{for_each_pair, Dims, Exec};
+use crate::error::{check_len, HintError};
+use crate::filter::{filter_clean, filter_reference, FilterParams};
+use crate::map::{HintMap, Hit, NONE, REF};
+use crate::sample::{for_each_valid, is_valid};
+
+/// Which behaviour to follow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Drop out-of-view points, nearest wins, reference priority; the geometric filter.
+    Clean,
+    /// The authors' public implementation (see the module docs); the Zhao filter.
+    Reference,
+}
+
+/// Parameters of [`aggregate_hints`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AggregateParams {
+    pub mode: Mode,
+    /// `None`: no filter.
+    pub filter: Option<FilterParams>,
+}
+
+/// Camera buffers of a `[batch, views]` stack: 9 intrinsic values and 16 `cam_from_world`
+/// values per camera, row-major, in f64.
+#[derive(Debug, Clone, Copy)]
+pub struct CameraSlices<'a> {
+    pub intrinsics: &'a [f64],
+    pub cam_from_world: &'a [f64],
+}
+
+/// Output buffers: `depth` `[batch, height, width]` and optionally `source` (same size, `-1`
+/// none, `0` reference, `v` source view).
+pub struct Output<'a> {
+    pub depth: &'a mut [f32],
+    pub source: Option<&'a mut [i32]>,
+}
+
+/// Hits of one source view in row-major source order: `(target pixel, hit)`.
+fn project_view(hints: &[f32], proj: &Projector, dims: Dims, view: u16) -> Vec<(u32, Hit)> {
+    let (w, h) = (dims.width, dims.height);
+    let mut hits = Vec::new();
+    for_each_valid(hints, |i, d| {
+        let [x, y, z] = proj.apply((i % w) as f64, (i / w) as f64, f64::from(d));
+        if !(z > 0.0) {
+            return;
+        }
+        let (u, v) = (x / z, y / z);
+        let (ur, vr) = (round_pixel(u), round_pixel(v));
+        if !(ur >= 0.0 && ur < w as f64 && vr >= 0.0 && vr < h as f64) {
+            return;
+        }
+        let zf = z as f32;
+        if !is_valid(zf) {
+            return;
+        }
+        let target = (vr as usize * w + ur as usize) as u32;
+        hits.push((
+            target,
+            Hit {
+                z: zf,
+                view,
+                dx: (u - ur) as f32,
+                dy: (v - vr) as f32,
+            },
+        ));
+    });
+    hits
+}
+
+/// Clean aggregation of one sample into `depth` (one map), returning the map.
+fn aggregate_clean<'a>(
+    hints: &[f32],
+    cams: &[Camera],
+    dims: Dims,
+    exec: Exec,
+    depth: &'a mut [f32],
+) -> HintMap<'a> {
+    let n = dims.pixels();
+    let project = |v: usize| {
+        let proj = Projector::new(&cams[0], &cams[v]);
+        project_view(&hints[v * n..(v + 1) * n], &proj, dims, v as u16)
+    };
+    let per_view: Vec<Vec<(u32, Hit)>> = match exec {
+        Exec::Serial => (1..dims.views).map(project).collect(),
+        Exec::Parallel => (1..dims.views).into_par_iter().map(project).collect(),
+    };
+    let mut tags = vec![NONE; n];
+    let total = per_view.iter().map(Vec::len).sum();
+    let mut hits: Vec<Hit> = Vec::with_capacity(total);
+    let mut targets: Vec<u32> = Vec::with_capacity(total);
+    // Minimum over (z, view, row-major index): views are concatenated in order and a hit only
+    // replaces a strictly farther one, so the winner is the same whatever the scheduling.
+    for (target, hit) in per_view.into_iter().flatten() {
+        let t = target as usize;
+        let cur = tags[t];
+        if cur == NONE || hit.z < hits[cur as usize].z {
+            tags[t] = hits.len() as u32;
+        }
+        hits.push(hit);
+        targets.push(target);
+    }
+    let reference = &hints[..n];
+    for (o, &r) in depth.iter_mut().zip(reference) {
+        *o = if is_valid(r) { r } else { 0.0 };
+    }
+    for_each_valid(reference, |p, _| tags[p] = REF);
+    for (i, (&t, hit)) in targets.iter().zip(&hits).enumerate() {
+        if tags[t as usize] == i as u32 {
+            depth[t as usize] = hit.z;
+        }
+    }
+    HintMap {
+        height: dims.height,
+        width: dims.width,
+        depth,
+        tags,
+        hits,
+    }
+}
+
+/// Pixel index the authors' code computes: round half to even, cast to int64 the way x86 does
+/// (NaN and out-of-range values become `i64::MIN`), then clamp into `[0, n - 1]`.
+pub fn reference_index(v: f64, n: usize) -> usize {
+    let r = round_pixel(v);
+    // 2^63 is exactly representable; every f64 in [-2^63, 2^63) converts exactly.
+    const LIMIT: f64 = 9_223_372_036_854_775_808.0;
+    let i = if (-LIMIT..LIMIT).contains(&r) {
+        r as i64
+    } else {
+        i64::MIN
+    };
+    i.clamp(0, n as i64 - 1) as usize
+}
+
+/// The authors' aggregation of one sample (see the module docs).
+fn aggregate_reference<'a>(
+    hints: &[f32],
+    cams: &[Camera],
+    dims: Dims,
+    depth: &'a mut [f32],
+) -> HintMap<'a> {
+    let (w, h, n) = (dims.width, dims.height, dims.pixels());
+    let mut tags = vec![NONE; n];
+    let mut hits: Vec<Hit> = Vec::new();
+    for (o, &r) in depth.iter_mut().zip(&hints[..n]) {
+        *o = if is_valid(r) { r } else { 0.0 };
+    }
+    for_each_valid(&hints[..n], |p, _| tags[p] = REF);
+    // Last writer per target pixel for the current view: (source pixel index, z, valid).
+    let mut writer: Vec<Option<(usize, f32, bool)>> = vec![None; n];
+    let mut touched: Vec<usize> = Vec::new();
+    for v in 1..dims.views {
+        let proj = Projector::new(&cams[0], &cams[v]);
+        let src = &hints[v * n..(v + 1) * n];
+        let last_invalid = src.iter().rposition(|&d| !is_valid(d));
+        for_each_valid(src, |i, d| {
+            let [x, y, z] = proj.apply((i % w) as f64, (i / w) as f64, f64::from(d));
+            let t = reference_index(y / z, h) * w + reference_index(x / z, w);
+            if writer[t].is_none() {
+                touched.push(t);
+            }
+            writer[t] = Some((i, z as f32, z as f32 > 0.0));
+        });
+        // Every non-hint pixel has depth 0 and lands on the epipole b, with validity 0.
+        if let Some(last) = last_invalid {
+            let [bx, by, bz] = proj.b;
+            let e = reference_index(by / bz, h) * w + reference_index(bx / bz, w);
+            match writer[e] {
+                Some((i, _, _)) if i > last => {}
+                Some(_) => writer[e] = Some((last, 0.0, false)),
+                None => {
+                    touched.push(e);
+                    writer[e] = Some((last, 0.0, false));
+                }
+            }
+        }
+        for &t in &touched {
+            if let Some((_, z, true)) = writer[t] {
+                depth[t] = z;
+                tags[t] = hits.len() as u32;
+                hits.push(Hit {
+                    z,
+                    view: v as u16,
+                    dx: 0.0,
+                    dy: 0.0,
+                });
+            }
+            writer[t] = None;
+        }
+        touched.clear();
+    }
+    HintMap {
+        height: h,
+        width: w,
+        depth,
+        tags,
+        hits,
+    }
+}
+
+/// Aggregates `hints` (`[batch, views, height, width]`) into the reference view of each sample
+/// and optionally filters the result (see the module docs and [`crate::filter`]).
+pub fn aggregate_hints(
+    hints: &[f32],
+    dims: Dims,
+    cameras: CameraSlices<'_>,
+    params: &AggregateParams,
+    exec: Exec,
+    out: Output<'_>,
+) -> Result<(), HintError> {
+    dims.validate("hints")?;
+    check_len("hints", hints, dims.stack_len()?)?;
+    let n = dims.pixels();
+    check_len("out", out.depth, dims.batch * n)?;
+    if let Some(src) = &out.source {
+        check_len("source", src, dims.batch * n)?;
+    }
+    if let Some(f) = &params.filter {
+        f.validate()?;
+    }
+    let cams = cameras_from_slices(
+        cameras.intrinsics,
+        cameras.cam_from_world,
+        dims.batch,
+        dims.views,
+    )?;
+    let per_sample = |b: usize, depth: &mut [f32], source: Option<&mut [i32]>| {
+        let sample_hints = &hints[b * dims.views * n..(b + 1) * dims.views * n];
+        let sample_cams = &cams[b * dims.views..(b + 1) * dims.views];
+        let mut map = match params.mode {
+            Mode::Clean => aggregate_clean(sample_hints, sample_cams, dims, exec, depth),
+            Mode::Reference => aggregate_reference(sample_hints, sample_cams, dims, depth),
+        };
+        if let Some(f) = &params.filter {
+            let removed = match params.mode {
+                Mode::Clean => filter_clean(&map, sample_cams, f, exec),
+                Mode::Reference => filter_reference(map.depth, &sample_cams[0], map.width, f),
+            };
+            map.remove(&removed);
+        }
+        if let Some(source) = source {
+            map.write_sources(source);
+        }
+    };
+    for_each_pair(exec, out.depth, out.source, n, per_sample);
+    Ok(())
+}

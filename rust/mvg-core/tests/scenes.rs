@@ -1,0 +1,508 @@
+//! Hand-built scenes with known answers, and round-trip properties of the camera mapping.
+
+use mvg_core::camera::{cameras_from_slices, Projector};
+use mvg_core::rng::{normal, uniform};
+use mvg_core::{
+    aggregate_hints, sample_hints, AggregateParams, CameraSlices, Dims, Exec, FilterParams,
+    HintError, Mode, Output, Pattern, SampleParams,
+};
+
+const W: usize = 64;
+const H: usize = 32;
+const F: f64 = 100.0;
+
+fn intrinsics() -> [f64; 9] {
+    [F, 0.0, 32.0, 0.0, F, 16.0, 0.0, 0.0, 1.0]
+}
+
+/// World-to-camera pose of a camera with identity rotation centred at `centre`.
+fn translated(centre: [f64; 3]) -> [f64; 16] {
+    [
+        1.0, 0.0, 0.0, -centre[0], 0.0, 1.0, 0.0, -centre[1], 0.0, 0.0, 1.0, -centre[2], 0.0, 0.0,
+        0.0, 1.0,
+    ]
+}
+
+/// A scene of `poses.len()` views with the given hints `(view, row, col, depth)`.
+struct Scene {
+    hints: Vec<f32>,
+    intrinsics: Vec<f64>,
+    poses: Vec<f64>,
+    views: usize,
+}
+
+impl Scene {
+    fn new(poses: &[[f64; 16]], hints: &[(usize, usize, usize, f32)]) -> Self {
+        let views = poses.len();
+        let mut h = vec![0.0f32; views * H * W];
+        for &(v, r, c, d) in hints {
+            h[v * H * W + r * W + c] = d;
+        }
+        Self {
+            hints: h,
+            intrinsics: (0..views).flat_map(|_| intrinsics()).collect(),
+            poses: poses.iter().flatten().copied().collect(),
+            views,
+        }
+    }
+
+    fn run(&self, mode: Mode, filter: Option<FilterParams>) -> (Vec<f32>, Vec<i32>) {
+        let dims = Dims {
+            batch: 1,
+            views: self.views,
+            height: H,
+            width: W,
+        };
+        let mut depth = vec![0.0; H * W];
+        let mut source = vec![0; H * W];
+        for exec in [Exec::Serial, Exec::Parallel] {
+            aggregate_hints(
+                &self.hints,
+                dims,
+                CameraSlices {
+                    intrinsics: &self.intrinsics,
+                    cam_from_world: &self.poses,
+                },
+                &AggregateParams { mode, filter },
+                exec,
+                Output {
+                    depth: &mut depth,
+                    source: Some(&mut source),
+                },
+            )
+            .unwrap();
+        }
+        (depth, source)
+    }
+}
+
+fn at(map: &[f32], r: usize, c: usize) -> f32 {
+    map[r * W + c]
+}
+
+fn count(map: &[f32]) -> usize {
+    map.iter().filter(|&&d| d > 0.0).count()
+}
+
+const EYE: [f64; 16] = [
+    1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+];
+
+#[test]
+fn identity_pose_keeps_pixels_and_depths() {
+    let scene = Scene::new(&[EYE, EYE], &[(1, 3, 5, 2.5), (1, 20, 60, 7.0)]);
+    for mode in [Mode::Clean, Mode::Reference] {
+        let (depth, source) = scene.run(mode, None);
+        assert_eq!(at(&depth, 3, 5), 2.5);
+        assert_eq!(at(&depth, 20, 60), 7.0);
+        assert_eq!(count(&depth), 2);
+        assert_eq!(source[3 * W + 5], 1);
+        assert_eq!(source[0], -1);
+    }
+}
+
+#[test]
+fn fronto_parallel_plane_shifts_by_the_disparity() {
+    // Source 0.3 to the left of the reference; a plane at depth 2 gives disparity
+    // f * b / Z = 15 px towards the left in the reference.
+    let scene = Scene::new(
+        &[EYE, translated([-0.3, 0.0, 0.0])],
+        &[(1, 7, 40, 2.0), (1, 9, 10, 2.0)],
+    );
+    let (depth, source) = scene.run(Mode::Clean, None);
+    assert!((at(&depth, 7, 25) - 2.0).abs() < 1e-6);
+    assert_eq!(source[7 * W + 25], 1);
+    // Column 10 - 15 = -5 is outside the image: dropped, never clamped.
+    assert_eq!(count(&depth), 1);
+    // The authors' code clamps it onto column 0.
+    let (depth, _) = scene.run(Mode::Reference, None);
+    assert!((at(&depth, 9, 0) - 2.0).abs() < 1e-6);
+    assert_eq!(count(&depth), 2);
+}
+
+#[test]
+fn depth_in_the_reference_camera_is_stored() {
+    // Source 1 unit behind the reference (centre z = -1): its depth 3 is depth 2 in the reference.
+    let scene = Scene::new(&[EYE, translated([0.0, 0.0, -1.0])], &[(1, 16, 32, 3.0)]);
+    let (depth, _) = scene.run(Mode::Clean, None);
+    assert!((at(&depth, 16, 32) - 2.0).abs() < 1e-6);
+}
+
+#[test]
+fn points_behind_the_reference_camera_are_dropped() {
+    // Source 5 units in front of the reference, looking back at it (180 degrees about y):
+    // depth 8 lands 3 units behind the reference camera.
+    let back = [
+        -1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 5.0, 0.0, 0.0, 0.0, 1.0,
+    ];
+    let scene = Scene::new(&[EYE, back], &[(1, 16, 32, 8.0), (1, 16, 30, 2.0)]);
+    let (depth, source) = scene.run(Mode::Clean, None);
+    assert_eq!(count(&depth), 1, "only the point 3 units in front survives");
+    // Depth 2 from z = 5 looking back: x = 0.04, z = 3 in the reference, column 32 + 4/3 -> 33.
+    assert!((at(&depth, 16, 33) - 3.0).abs() < 1e-6);
+    assert_eq!(source[16 * W + 33], 1);
+}
+
+#[test]
+fn two_points_on_one_pixel_keep_the_nearer() {
+    let scene = Scene::new(&[EYE, EYE, EYE], &[(1, 4, 4, 3.0), (2, 4, 4, 2.0)]);
+    let (depth, source) = scene.run(Mode::Clean, None);
+    assert_eq!(at(&depth, 4, 4), 2.0);
+    assert_eq!(source[4 * W + 4], 2);
+    // Same when the nearer one comes first: no dependence on order.
+    let scene = Scene::new(&[EYE, EYE, EYE], &[(1, 4, 4, 2.0), (2, 4, 4, 3.0)]);
+    let (depth, source) = scene.run(Mode::Clean, None);
+    assert_eq!((at(&depth, 4, 4), source[4 * W + 4]), (2.0, 1));
+    // The authors' code keeps the last view's value instead.
+    let (depth, source) = scene.run(Mode::Reference, None);
+    assert_eq!((at(&depth, 4, 4), source[4 * W + 4]), (3.0, 2));
+}
+
+#[test]
+fn two_points_of_one_view_on_one_pixel_keep_the_nearer() {
+    // A source 0.5 to the right: reference column = source column + 50 / depth, so
+    // (row 3, col 30, depth 2.5) and (row 3, col 40, depth 5) both land on column 50.
+    let scene = Scene::new(
+        &[EYE, translated([0.5, 0.0, 0.0])],
+        &[(1, 3, 30, 2.5), (1, 3, 40, 5.0)],
+    );
+    let (depth, _) = scene.run(Mode::Clean, None);
+    assert!((at(&depth, 3, 50) - 2.5).abs() < 1e-6);
+    assert_eq!(count(&depth), 1);
+    // The authors' code keeps the row-major last writer (column 40, depth 5).
+    let (depth, _) = scene.run(Mode::Reference, None);
+    assert!((at(&depth, 3, 50) - 5.0).abs() < 1e-6);
+}
+
+#[test]
+fn reference_hints_have_priority() {
+    let scene = Scene::new(&[EYE, EYE], &[(0, 5, 5, 4.0), (1, 5, 5, 2.0)]);
+    let (depth, source) = scene.run(Mode::Clean, None);
+    assert_eq!((at(&depth, 5, 5), source[5 * W + 5]), (4.0, 0));
+    let (depth, source) = scene.run(Mode::Reference, None);
+    assert_eq!((at(&depth, 5, 5), source[5 * W + 5]), (2.0, 1));
+}
+
+#[test]
+fn non_hint_pixels_erase_the_epipole_in_reference_mode() {
+    // The source centre (0.2, 0, -1) lies on the reference ray through pixel (row 16, col 12),
+    // its epipole. The source hint at (16, 12) with depth 3 sees the point (-0.4, 0, 2) on that
+    // ray, so it lands on the epipole too, and the later non-hint pixels of the source (all
+    // mapped to the epipole with validity 0) overwrite it in the authors' code.
+    let scene = Scene::new(&[EYE, translated([0.2, 0.0, -1.0])], &[(1, 16, 12, 3.0)]);
+    let cams = cameras_from_slices(&scene.intrinsics, &scene.poses, 1, 2).unwrap();
+    let proj = Projector::new(&cams[0], &cams[1]);
+    let [bx, by, bz] = proj.b;
+    assert_eq!(((bx / bz).round(), (by / bz).round()), (12.0, 16.0));
+    let (clean, _) = scene.run(Mode::Clean, None);
+    assert!((at(&clean, 16, 12) - 2.0).abs() < 1e-6);
+    assert_eq!(count(&clean), 1);
+    let (reference, _) = scene.run(Mode::Reference, None);
+    assert_eq!(count(&reference), 0);
+}
+
+/// Reference at the origin; a foreground half-plane `X >= 0` at depth 1 (columns >= 32 in the
+/// reference) before a background plane at depth 3; the source sits 0.06 to the left.
+/// Background points the source sees at columns 34..37 land on reference columns 32..35,
+/// inside the foreground: occluded. Those at columns < 34 stay visible.
+fn depth_edge_scene() -> Scene {
+    Scene::new(
+        &[EYE, translated([-0.06, 0.0, 0.0])],
+        &[
+            (0, 16, 32, 1.0), // reference: the foreground edge
+            (0, 16, 29, 3.0), // reference: background left of it
+            (1, 16, 35, 3.0), // occluded background -> (16, 33)
+            (1, 16, 33, 3.0), // visible background next to the edge -> (16, 31)
+            (1, 16, 44, 1.0), // foreground -> (16, 38)
+        ],
+    )
+}
+
+#[test]
+fn occluded_background_is_removed_and_the_visible_edge_kept() {
+    let scene = depth_edge_scene();
+    let (raw, _) = scene.run(Mode::Clean, None);
+    assert!(
+        (at(&raw, 16, 33) - 3.0).abs() < 1e-5,
+        "occluded point projected"
+    );
+    assert!((at(&raw, 16, 31) - 3.0).abs() < 1e-5);
+    assert!((at(&raw, 16, 38) - 1.0).abs() < 1e-5);
+    let (depth, source) = scene.run(Mode::Clean, Some(FilterParams::clean_default()));
+    assert_eq!(at(&depth, 16, 33), 0.0, "occluded background removed");
+    assert_eq!(source[16 * W + 33], -1);
+    assert!(
+        (at(&depth, 16, 31) - 3.0).abs() < 1e-5,
+        "visible background kept"
+    );
+    assert!((at(&depth, 16, 38) - 1.0).abs() < 1e-5, "foreground kept");
+    assert_eq!((at(&depth, 16, 32), at(&depth, 16, 29)), (1.0, 3.0));
+    // A gap larger than the depth step disables the tests.
+    let wide = FilterParams {
+        min_depth_gap: 2.5,
+        ..FilterParams::clean_default()
+    };
+    let (depth, _) = scene.run(Mode::Clean, Some(wide));
+    assert_eq!(count(&depth), count(&raw));
+}
+
+#[test]
+fn reference_filter_is_the_cross_rule() {
+    // The authors' filter removes any hint with a nearer one (by more than epsilon) in its row or
+    // column, occluded or not: both background hints beside the foreground go.
+    let scene = depth_edge_scene();
+    let zhao = FilterParams {
+        min_depth_gap: 1.0,
+        ..FilterParams::reference_default()
+    };
+    let (depth, _) = scene.run(Mode::Reference, Some(zhao));
+    assert_eq!(at(&depth, 16, 33), 0.0);
+    assert_eq!(at(&depth, 16, 31), 0.0);
+    assert!((at(&depth, 16, 38) - 1.0).abs() < 1e-5);
+    assert_eq!(
+        at(&depth, 16, 29),
+        0.0,
+        "even the reference's own hint 3 px away"
+    );
+    assert_eq!(at(&depth, 16, 32), 1.0);
+    // With the default epsilon of 3 raw units nothing differs enough.
+    let (depth, _) = scene.run(Mode::Reference, Some(FilterParams::reference_default()));
+    assert_eq!(count(&depth), 5);
+}
+
+/// A foreground source hint (source 0.5 to the left: reference column = source column -
+/// 50 / depth) beside a background reference hint at (10, 22), depth 5.
+fn rounding_scene(disparity: f64) -> Scene {
+    Scene::new(
+        &[EYE, translated([-0.5, 0.0, 0.0])],
+        &[(0, 10, 22, 5.0), (1, 10, 41, (50.0 / disparity) as f32)],
+    )
+}
+
+#[test]
+fn rounding_over_a_depth_edge_is_removed() {
+    let only_rounding = |ratio: f64| FilterParams {
+        rounding_ratio: ratio,
+        support: false,
+        ..FilterParams::clean_default()
+    };
+    // True column 41 - 20.45 = 20.55 rounds to 21: moved 0.45 towards the background hint,
+    // which lies 1.45 ahead along the shift.
+    let scene = rounding_scene(20.45);
+    let (raw, _) = scene.run(Mode::Clean, None);
+    assert!(at(&raw, 10, 21) > 0.0);
+    let (depth, _) = scene.run(Mode::Clean, Some(only_rounding(0.25)));
+    assert_eq!(at(&depth, 10, 21), 0.0, "0.45 > 0.25 * 1.45: removed");
+    let (depth, _) = scene.run(Mode::Clean, Some(only_rounding(1.0)));
+    assert!(
+        at(&depth, 10, 21) > 0.0,
+        "not moved past the neighbour: kept"
+    );
+    // True column 20.4 rounds to 20: moved away from the background, kept at any ratio.
+    let scene = rounding_scene(20.6);
+    let (depth, _) = scene.run(Mode::Clean, Some(only_rounding(0.01)));
+    assert!(at(&depth, 10, 20) > 0.0);
+}
+
+#[test]
+fn unsupported_projected_hints_are_removed() {
+    // A projected hint 30 % off the reference hints around it on a smooth surface goes; one
+    // agreeing with them stays.
+    let scene = Scene::new(
+        &[EYE, EYE],
+        &[
+            (0, 5, 5, 2.0),
+            (0, 5, 9, 2.0),
+            (1, 5, 7, 2.6),
+            (1, 8, 7, 2.01),
+        ],
+    );
+    let (depth, _) = scene.run(Mode::Clean, Some(FilterParams::clean_default()));
+    assert_eq!(at(&depth, 5, 7), 0.0);
+    assert!(at(&depth, 8, 7) > 0.0);
+    assert_eq!(
+        (at(&depth, 5, 5), at(&depth, 5, 9)),
+        (2.0, 2.0),
+        "reference hints stay"
+    );
+}
+
+#[test]
+fn round_trip_a_to_b_to_a() {
+    let mut n = 0u64;
+    let mut draw = |s: f64| {
+        n += 1;
+        normal(99, n) * s
+    };
+    for case in 0..500u64 {
+        let rot = nalgebra::Rotation3::from_scaled_axis(nalgebra::Vector3::new(
+            draw(0.1),
+            draw(0.1),
+            draw(0.1),
+        ));
+        let t = [draw(0.2), draw(0.2), draw(0.2)];
+        let r = rot.matrix();
+        let pose_b = [
+            r[(0, 0)],
+            r[(0, 1)],
+            r[(0, 2)],
+            t[0],
+            r[(1, 0)],
+            r[(1, 1)],
+            r[(1, 2)],
+            t[1],
+            r[(2, 0)],
+            r[(2, 1)],
+            r[(2, 2)],
+            t[2],
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        ];
+        let k = intrinsics();
+        let cams = cameras_from_slices(&[k, k].concat(), &[EYE, pose_b].concat(), 1, 2).unwrap();
+        let a_to_b = Projector::new(&cams[1], &cams[0]);
+        let b_to_a = Projector::new(&cams[0], &cams[1]);
+        let (x, y) = (uniform(7, 2 * case) * 63.0, uniform(7, 2 * case + 1) * 31.0);
+        let d = 1.0 + 4.0 * uniform(8, case);
+        let [xb, yb, zb] = a_to_b.apply(x, y, d);
+        assert!(zb > 0.0);
+        let [xa, ya, za] = b_to_a.apply(xb / zb, yb / zb, zb);
+        assert!(
+            (xa / za - x).abs() < 1e-9 && (ya / za - y).abs() < 1e-9,
+            "case {case}"
+        );
+        assert!((za - d).abs() < 1e-9 * d);
+        // Through the rounded pixel of B, back in A the point is within 0.5 px scaled by the
+        // local magnification (close to 1 for these small motions).
+        let (ub, vb) = ((xb / zb).round(), (yb / zb).round());
+        let [xa, ya, za] = b_to_a.apply(ub, vb, zb);
+        let err = ((xa / za - x).powi(2) + (ya / za - y).powi(2)).sqrt();
+        assert!(err < 0.5 * 2f64.sqrt() * 1.3, "case {case}: {err}");
+    }
+}
+
+#[test]
+fn sampling_is_deterministic_and_thread_independent() {
+    let dims = Dims {
+        batch: 2,
+        views: 3,
+        height: H,
+        width: W,
+    };
+    let depth: Vec<f32> = (0..dims.stack_len().unwrap())
+        .map(|i| {
+            if i % 7 == 0 {
+                0.0
+            } else {
+                1.0 + (i % 13) as f32
+            }
+        })
+        .collect();
+    for pattern in [Pattern::Uniform, Pattern::Grid, Pattern::Lines] {
+        let params = SampleParams {
+            density: 0.1,
+            seed: 42,
+            pattern,
+            noise: 0.01,
+            outliers: 0.1,
+        };
+        let mut a = vec![0.0; depth.len()];
+        let mut b = vec![0.0; depth.len()];
+        sample_hints(&depth, dims, &params, Exec::Serial, &mut a).unwrap();
+        sample_hints(&depth, dims, &params, Exec::Parallel, &mut b).unwrap();
+        assert_eq!(a, b);
+        let kept = a.iter().filter(|&&d| d > 0.0).count() as f64 / a.len() as f64;
+        assert!((kept - 0.1 * 6.0 / 7.0).abs() < 0.03, "{pattern:?}: {kept}");
+        // Invalid pixels never become hints.
+        assert!(a.iter().zip(&depth).all(|(&h, &d)| d > 0.0 || h == 0.0));
+        // Views differ.
+        let n = H * W;
+        assert_ne!(&a[..n], &a[n..2 * n]);
+    }
+}
+
+#[test]
+fn bad_input_is_an_error_not_a_panic() {
+    let dims = Dims {
+        batch: 1,
+        views: 2,
+        height: H,
+        width: W,
+    };
+    let scene = depth_edge_scene();
+    let mut depth = vec![0.0; H * W];
+    let run = |dims: Dims, k: &[f64], e: &[f64], f: Option<FilterParams>, out: &mut [f32]| {
+        aggregate_hints(
+            &scene.hints,
+            dims,
+            CameraSlices {
+                intrinsics: k,
+                cam_from_world: e,
+            },
+            &AggregateParams {
+                mode: Mode::Clean,
+                filter: f,
+            },
+            Exec::Serial,
+            Output {
+                depth: out,
+                source: None,
+            },
+        )
+    };
+    let zero_views = Dims { views: 0, ..dims };
+    assert!(matches!(
+        run(
+            zero_views,
+            &scene.intrinsics,
+            &scene.poses,
+            None,
+            &mut depth
+        ),
+        Err(HintError::Size { .. })
+    ));
+    let e = run(dims, &scene.intrinsics[..9], &scene.poses, None, &mut depth).unwrap_err();
+    assert!(e.to_string().starts_with("intrinsics:"), "{e}");
+    let mut singular = scene.intrinsics.clone();
+    singular[9] = 0.0;
+    let e = run(dims, &singular, &scene.poses, None, &mut depth).unwrap_err();
+    assert!(e.to_string().contains("singular"), "{e}");
+    let mut scaled = scene.poses.clone();
+    scaled[16] = 3.0;
+    let e = run(dims, &scene.intrinsics, &scaled, None, &mut depth).unwrap_err();
+    assert!(e.to_string().contains("not rigid"), "{e}");
+    let even = FilterParams {
+        window: 4,
+        ..FilterParams::clean_default()
+    };
+    let e = run(
+        dims,
+        &scene.intrinsics,
+        &scene.poses,
+        Some(even),
+        &mut depth,
+    )
+    .unwrap_err();
+    assert!(e.to_string().starts_with("window:"), "{e}");
+    let e = run(
+        dims,
+        &scene.intrinsics,
+        &scene.poses,
+        None,
+        &mut depth[..10],
+    )
+    .unwrap_err();
+    assert!(matches!(e, HintError::Length { .. }));
+    let params = SampleParams {
+        density: 1.5,
+        seed: 0,
+        pattern: Pattern::Uniform,
+        noise: 0.0,
+        outliers: 0.0,
+    };
+    let mut out = vec![0.0; scene.hints.len()];
+    let e = sample_hints(&scene.hints, dims, &params, Exec::Serial, &mut out).unwrap_err();
+    assert!(e.to_string().starts_with("density:"), "{e}");
+}
