@@ -1,0 +1,202 @@
+"""``mvg demo``: guided vs unguided multi-view stereo on a generated scene, with nothing to download.
+
+::
+
+    mvg demo [--out mvg-demo] [--scene SCENE] [--scene-views 5 --height 128 --width 160 --scene-seed 0]
+             [--unguided CKPT --guided CKPT]
+
+1. generates a procedural scene with exact depth (:mod:`mvg.data.synth`) into ``OUT/scene``, or
+   uses ``--scene SCENE`` (MVSNet layout; metrics need its ``depths/``);
+2. runs the two networks shipped with mvg, ``mvg/checkpoints/demo-none.pt`` (unguided) and
+   ``demo-fmvg.pt`` (guided by filtered multi-view hints), or ``--unguided``/``--guided``, on
+   every view with the same hints;
+3. fuses each network's depth maps into ``OUT/unguided.ply`` and ``OUT/guided.ply``;
+4. writes ``OUT/panels/*.png`` (image, hints, GT, both depths and their errors) and
+   ``OUT/metrics.json``, and prints the depth and point-cloud metrics side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mvg.commands.eval import add_data_arguments, data_config
+from mvg.commands.reconstruct import (
+    DEMO_CHECKPOINTS,
+    ScenePrediction,
+    add_fusion_arguments,
+    check_scene,
+    choose_hint_source,
+    fusion_config,
+    packaged_checkpoint,
+    predict_scene,
+)
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments of ``mvg demo``."""
+    parser.add_argument("--out", type=Path, default=Path("mvg-demo"), help="output folder (default: mvg-demo)")
+    parser.add_argument("--scene", type=Path, default=None, help="run on this scene instead of a generated one")
+    parser.add_argument("--unguided", type=Path, default=None, metavar="CKPT", help="instead of the packaged demo-none.pt")
+    parser.add_argument("--guided", type=Path, default=None, metavar="CKPT", help="instead of the packaged demo-fmvg.pt")
+    gen = parser.add_argument_group("generated scene")
+    gen.add_argument("--scene-views", type=int, default=5, help="views of the generated scene")
+    gen.add_argument("--height", type=int, default=128, help="image height of the generated scene")
+    gen.add_argument("--width", type=int, default=160, help="image width of the generated scene")
+    gen.add_argument("--scene-seed", type=int, default=0, help="seed of the generated scene")
+    add_data_arguments(parser)
+    add_fusion_arguments(parser)
+
+
+def _gt_cloud(prediction: ScenePrediction) -> np.ndarray | None:
+    """World points of every view's GT depth (None without GT)."""
+    import torch
+
+    from mvg.geometry import depth_to_points
+
+    clouds = []
+    for view_id, gt in prediction.gt.items():
+        if gt is None:
+            return None
+        view = prediction.views[view_id]
+        pts = depth_to_points(
+            torch.from_numpy(gt.astype(np.float64))[None],
+            torch.from_numpy(view.intrinsics)[None],
+            torch.from_numpy(view.cam_from_world)[None],
+        )[0].numpy()
+        clouds.append(pts[gt > 0])
+    return np.concatenate(clouds) if clouds else None
+
+
+def _depth_metrics(prediction: ScenePrediction) -> dict[str, float] | None:
+    from mvg.evaluate import DepthMetrics
+
+    acc = DepthMetrics()
+    for view_id, view in prediction.views.items():
+        gt = prediction.gt[view_id]
+        if gt is None:
+            return None
+        acc.update(view.depth, gt, prediction.hints[view_id])
+    return acc.compute()
+
+
+def _cloud_metrics(points: np.ndarray, gt_cloud: np.ndarray, scale: float) -> dict[str, float]:
+    from mvg.pointcloud import accuracy_completeness
+
+    m = accuracy_completeness(points, gt_cloud, max_distance=0.1 * scale, threshold=0.01 * scale)
+    return {k: float(v) for k, v in m.to_dict().items()}
+
+
+def _print_results(depth: dict[str, dict[str, float]] | None, cloud: dict[str, dict[str, float]] | None) -> None:
+    from mvg.evaluate import format_comparison
+
+    if depth is not None:
+        print("depth metrics over all valid-GT pixels (abs thresholds in scene units)")
+        print(format_comparison(depth))
+        print("\nthe same over the pixels that are not hints")
+        print(format_comparison(depth, suffix="_nonhint"))
+    if cloud is not None:
+        names = list(cloud)
+        print("\npoint cloud vs the GT depth of all views (scene units; F-score at 1 % of the scene size)")
+        print(f"{'metric':<22}" + "".join(f"{n:>14}" for n in names))
+        for key in ("accuracy", "completeness", "overall", "precision", "recall", "fscore", "num_pred"):
+            print(f"{key:<22}" + "".join(f"{cloud[n][key]:>14.4g}" for n in names))
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with NaN floats replaced by None (JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _checkpoints(args: argparse.Namespace) -> dict[str, Path]:
+    """``{"none": unguided, "fmvg": guided}`` checkpoint paths (given or packaged)."""
+    given = {"none": args.unguided, "fmvg": args.guided}
+    options = {"none": "--unguided", "fmvg": "--guided"}
+    return {
+        name: given[name] if given[name] is not None else packaged_checkpoint(file, option=options[name])
+        for name, file in DEMO_CHECKPOINTS.items()
+    }
+
+
+def _scene(args: argparse.Namespace) -> Path:
+    """``--scene``, or a generated scene written to ``OUT/scene``."""
+    if args.scene is not None:
+        return args.scene
+    from mvg.data.synth import generate_scene, write_scene
+
+    scene_dir = args.out / "scene"
+    log.info("generating a %dx%d scene with %d views into %s", args.height, args.width, args.scene_views, scene_dir)
+    scene = generate_scene(args.scene_seed, num_views=args.scene_views, height=args.height, width=args.width)
+    return write_scene(scene, scene_dir)
+
+
+def _all_metrics(predictions: dict[str, ScenePrediction], clouds: dict[str, Any]) -> dict[str, Any]:
+    """Depth metrics per network and point-cloud metrics against the GT depth of all views."""
+    depth: dict[str, dict[str, float]] | None = {}
+    for label, prediction in predictions.items():
+        m = _depth_metrics(prediction)
+        depth = None if m is None or depth is None else {**depth, label: m}
+    gt_cloud = _gt_cloud(predictions["guided"])
+    cloud = None
+    if gt_cloud is not None and len(gt_cloud):
+        # distances relative to the scene's size: the median distance of its points to their centre
+        scale = float(np.median(np.linalg.norm(gt_cloud - gt_cloud.mean(0), axis=1)))
+        cloud = {label: _cloud_metrics(c.points, gt_cloud, scale) for label, c in clouds.items()}
+    return {"depth": depth, "cloud": cloud}
+
+
+def _write_panels(guided: ScenePrediction, unguided: ScenePrediction, folder: Path) -> None:
+    from mvg.viz import comparison_panel, save_png
+
+    for view_id, view in guided.views.items():
+        lo, hi = guided.depth_range[view_id]
+        hints = guided.hints[view_id] if guided.hints[view_id] is not None else np.zeros_like(view.depth)
+        panel = comparison_panel(
+            view.image, hints, unguided.views[view_id].depth, view.depth, depth_min=lo, depth_max=hi, gt=guided.gt[view_id]
+        )
+        save_png(folder / f"{view_id:08d}.png", panel)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Generate (or read) the scene, run both networks, fuse, draw, print."""
+    from mvg.checkpoint import load_model
+    from mvg.fsutil import atomic_write_text
+    from mvg.fusion import fuse_depth_maps, write_ply
+    from mvg.train import build_dataset, resolve_device
+
+    fusion = fusion_config(args)
+    ckpts = _checkpoints(args)  # fail before any work
+    out: Path = args.out
+    scene_dir = _scene(args)
+    pairs = check_scene(scene_dir)
+    choose_hint_source(args, scene_dir)
+    device = resolve_device(args.device)
+    models = {name: load_model(path, device) for name, path in ckpts.items()}
+    guided_model, guided_ckpt = models["fmvg"]
+    if not guided_model.guided or models["none"][0].guided or models["none"][0].name != guided_model.name:
+        log.warning("the demo checkpoints are not an unguided/guided pair of one network")
+    dataset = build_dataset(data_config(args, guided_ckpt, scene_dir))  # the same hints for both
+    labels = {"none": "unguided", "fmvg": "guided"}
+    predictions = {labels[n]: predict_scene(m, dataset, device=device, workers=args.workers) for n, (m, _) in models.items()}
+    clouds = {label: fuse_depth_maps(p.views, pairs, fusion) for label, p in predictions.items()}
+    for label, cloud in clouds.items():
+        write_ply(out / f"{label}.ply", cloud.points, cloud.colors)
+    _write_panels(predictions["guided"], predictions["unguided"], out / "panels")
+    metrics = _all_metrics(predictions, clouds)
+    result = {"scene": str(scene_dir), **metrics}
+    atomic_write_text(out / "metrics.json", json.dumps(_finite(result), indent=2, allow_nan=False) + "\n")
+    _print_results(metrics["depth"], metrics["cloud"])
+    print(f"\nwrote {out / 'guided.ply'}, {out / 'unguided.ply'}, {out / 'panels'}/, {out / 'metrics.json'}")
+    return 0

@@ -1,0 +1,112 @@
+"""``mvg eval``: depth metrics of a checkpoint on a dataset.
+
+::
+
+    mvg eval --ckpt run/last.pt --data DIR [--layout mvsnet|rgbd --poses cam_from_world|world_from_cam
+             --depth-scale 1000 --guidance fmvg --density 0.03 --seed 0 --views 3 --split test
+             --json metrics.json --save preds/]
+
+Hint mode, density, views and seed default to the values the checkpoint was trained with. The
+metrics (see :mod:`mvg.evaluate`) are printed as a table over all valid-GT pixels and over the
+non-hint ones; ``--json`` writes them with the names ``err_abs_1`` ... ``mae``, the same with
+``_nonhint``, and ``images``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def add_data_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options shared by ``eval``, ``reconstruct`` and ``demo`` for reading a dataset."""
+    group = parser.add_argument_group("data and hints")
+    group.add_argument("--guidance", help="hints: none, g, mvg or fmvg (default: as trained)")
+    group.add_argument("--density", type=float, help="fraction of depth pixels sampled as hints, in [0, 1] (default: as trained)")
+    group.add_argument("--hints", choices=("gt", "sfm"), default=None, help="hint source: sample the GT depth, or the scene's SfM points (hints/)")
+    group.add_argument("--seed", type=int, help="seed of the hint sampling (default: as trained)")
+    group.add_argument("--views", type=int, help="views per sample, reference + sources (default: as trained)")
+    group.add_argument("--data-option", action="append", default=[], metavar="KEY=VALUE", help="extra dataset argument")
+    group.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    group.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments of ``mvg eval``."""
+    parser.add_argument("--ckpt", type=Path, required=True, help="checkpoint written by mvg train")
+    parser.add_argument("--data", type=Path, required=True, help="scene folder or dataset root")
+    parser.add_argument("--layout", default="mvsnet", help="mvsnet (default) or rgbd")
+    parser.add_argument("--poses", default=None, help="rgbd layout: cam_from_world or world_from_cam")
+    parser.add_argument("--depth-scale", type=float, default=None, help="rgbd layout: depth PNG units per scene unit")
+    parser.add_argument("--split", default=None, help="list of a dataset root (default: test.txt if present, else all)")
+    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--limit", type=int, default=None, metavar="N", help="evaluate only the first N samples")
+    parser.add_argument("--json", type=Path, default=None, help="write the metrics to this JSON file")
+    parser.add_argument("--save", type=Path, default=None, metavar="DIR", help="write depth/confidence PFMs here")
+    add_data_arguments(parser)
+
+
+def data_config(args: argparse.Namespace, checkpoint: dict, root: Path, **extra):
+    """The DataConfig of the command line for ``checkpoint`` (see ``data_config_for_checkpoint``)."""
+    from mvg.config import parse_assignment
+    from mvg.evaluate import data_config_for_checkpoint
+
+    options = dict(parse_assignment(text) for text in args.data_option)
+    return data_config_for_checkpoint(
+        checkpoint,
+        root,
+        guidance=args.guidance,
+        density=args.density,
+        seed=args.seed,
+        num_views=args.views,
+        hint_source=args.hints,
+        options=options or None,
+        **extra,
+    )
+
+
+def make_loader(dataset, *, batch_size: int = 1, workers: int = 0):
+    """A sequential DataLoader (evaluation order = dataset order)."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    if batch_size < 1 or workers < 0:
+        raise ValueError(f"batch_size/workers: expected >= 1 and >= 0, got {batch_size} and {workers}")
+    return DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers, generator=torch.Generator())
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate; print the table; optionally write JSON and predictions."""
+    from mvg.checkpoint import load_model
+    from mvg.evaluate import evaluate, format_table
+    from mvg.fsutil import atomic_write_text
+    from mvg.train import build_dataset, resolve_device
+
+    device = resolve_device(args.device)
+    model, checkpoint = load_model(args.ckpt, device)
+    extra = {"layout": args.layout, "poses": args.poses, "depth_scale": args.depth_scale, "split": args.split}
+    data = data_config(args, checkpoint, args.data, **extra)
+    if data.guided and not model.guided:
+        log.warning("the checkpoint is an unguided %s: the %s hints are not used", model.name, data.guidance)
+    dataset = build_dataset(data, split="test")  # test.txt of a dataset root, unless --split
+    if len(dataset) == 0:
+        raise ValueError(f"data: {args.data} has no samples to evaluate")
+    if args.limit is not None:
+        if args.limit < 1:
+            raise ValueError(f"limit: expected >= 1 samples, got {args.limit}")
+        from torch.utils.data import Subset
+
+        dataset = Subset(dataset, range(min(args.limit, len(dataset))))
+    loader = make_loader(dataset, batch_size=args.batch_size, workers=args.workers)
+    metrics = evaluate(model, loader, device=device, amp=device.type == "cuda", save_dir=args.save)
+    title = f"{model.name} ({'guided' if model.guided else 'unguided'}), hints {data.guidance} at density {data.density:g}"
+    print(format_table(metrics, title=title))
+    if args.json is not None:
+        clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in metrics.items()}
+        atomic_write_text(args.json, json.dumps(clean, indent=2) + "\n")
+    return 0

@@ -1,0 +1,174 @@
+"""``mvg reconstruct``: depth for every reference view of a scene, fused into a coloured point cloud.
+
+::
+
+    mvg reconstruct --scene SCENE [--ckpt CKPT --guidance fmvg --density 0.03 --out DIR
+                    --min-views 3 --min-confidence 0.8 --max-reproj-error 1 --max-rel-depth-error 0.01]
+
+Without ``--ckpt`` the guided demo network shipped with mvg (``mvg/checkpoints/demo-fmvg.pt``)
+is used. Writes ``OUT/fused.ply``, ``OUT/depth_est/*.pfm``, ``OUT/confidence/*.pfm`` and
+``OUT/pictures/*.png`` (depth in the turbo colormap). The fusion thresholds default to
+PatchmatchNet's (used by the paper).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from mvg.commands.eval import add_data_arguments, data_config, make_loader
+
+log = logging.getLogger(__name__)
+
+DEMO_CHECKPOINTS = {"none": "demo-none.pt", "fmvg": "demo-fmvg.pt"}
+
+
+def checkpoint_dir() -> Path:
+    """The folder of the checkpoints shipped with mvg (package data ``mvg/checkpoints/``)."""
+    return Path(str(resources.files("mvg").joinpath("checkpoints")))
+
+
+def packaged_checkpoint(name: str, *, option: str = "--ckpt") -> Path:
+    """Path of a checkpoint shipped in ``mvg/checkpoints/``; a clear error when it is missing.
+
+    ``option`` names the flag that gives a checkpoint instead (for the message).
+    """
+    from mvg.errors import CheckpointError
+
+    path = checkpoint_dir() / name
+    if not path.is_file():
+        raise CheckpointError(
+            f"{path}: packaged checkpoint not found (this mvg install ships without it; "
+            f"train one with `mvg train` and pass {option} CKPT, or reinstall mvg)"
+        )
+    return path
+
+
+def add_fusion_arguments(parser: argparse.ArgumentParser) -> None:
+    from mvg.fusion import FusionConfig
+
+    d = FusionConfig()
+    group = parser.add_argument_group("fusion (geometric consistency)")
+    group.add_argument("--min-views", type=int, default=d.min_consistent_views, help="consistent source views needed")
+    group.add_argument("--min-confidence", type=float, default=d.min_confidence, help="photometric confidence threshold")
+    group.add_argument("--max-reproj-error", type=float, default=d.max_reproj_error, help="pixels")
+    group.add_argument("--max-rel-depth-error", type=float, default=d.max_rel_depth_error, help="relative")
+    group.add_argument("--max-source-views", type=int, default=d.max_source_views, help="sources checked per view")
+    group.add_argument("--prune-radius", type=float, default=None, help="drop near-duplicate points within this distance")
+
+
+def fusion_config(args: argparse.Namespace):
+    from mvg.fusion import FusionConfig
+
+    return FusionConfig(
+        max_reproj_error=args.max_reproj_error,
+        max_rel_depth_error=args.max_rel_depth_error,
+        min_confidence=args.min_confidence,
+        min_consistent_views=args.min_views,
+        max_source_views=args.max_source_views,
+        prune_radius=args.prune_radius,
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments of ``mvg reconstruct``."""
+    parser.add_argument("--scene", type=Path, required=True, help="scene folder (MVSNet layout)")
+    parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: the packaged guided demo network)")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default: SCENE/mvg)")
+    add_data_arguments(parser)
+    add_fusion_arguments(parser)
+
+
+@dataclass
+class ScenePrediction:
+    """Per reference view: the :class:`mvg.fusion.ViewDepth` and what the pictures need."""
+
+    views: dict[int, Any] = field(default_factory=dict)
+    hints: dict[int, Any] = field(default_factory=dict)
+    gt: dict[int, Any] = field(default_factory=dict)
+    depth_range: dict[int, tuple[float, float]] = field(default_factory=dict)
+    scene: str = ""
+
+
+def choose_hint_source(args: argparse.Namespace, scene: Path) -> None:
+    """Without ``--hints``: a scene with SfM points but no GT depth (from `mvg sfm`) uses its points."""
+    if args.hints is None and not (scene / "depths").is_dir() and (scene / "hints").is_dir():
+        log.info("%s has SfM points and no depth maps: the hints are its SfM points", scene)
+        args.hints = "sfm"
+
+
+def check_scene(scene: Path) -> dict[int, list[int]]:
+    """The scene's view pairs; a clear error when it is not a multi-view scene."""
+    from mvg.errors import DataError
+    from mvg.fusion import pairs_from_file
+
+    if not scene.is_dir():
+        raise DataError(scene, "scene folder not found")
+    pair_file = scene / "pair.txt"
+    if not pair_file.is_file():
+        raise DataError(pair_file, "missing (a scene needs images/, cams/ and pair.txt)")
+    pairs = pairs_from_file(pair_file)
+    views = set(pairs) | {s for sources in pairs.values() for s in sources}
+    if len(views) < 2 or not any(pairs.values()):
+        raise DataError(scene, f"a multi-view scene needs at least 2 views with sources, found {len(views)} view(s)")
+    return pairs
+
+
+def predict_scene(model: Any, dataset: Any, *, device: Any, workers: int = 0) -> ScenePrediction:
+    """Run ``model`` on every sample (reference view) of a one-scene ``dataset``."""
+    from mvg.evaluate import predict
+    from mvg.fusion import views_from_batch
+
+    out = ScenePrediction()
+    loader = make_loader(dataset, batch_size=1, workers=workers)
+    for batch, outputs in predict(model, loader, device=device, amp=getattr(device, "type", "") == "cuda", desc=model.name):
+        for b, (view_id, view) in enumerate(views_from_batch(batch, outputs)):
+            out.views[view_id] = view
+            out.hints[view_id] = batch["hints"][b, 0].numpy() if "hints" in batch else None
+            mask = batch["mask"][b].bool()
+            out.gt[view_id] = (batch["depth"][b] * mask).numpy() if bool(mask.any()) else None
+            out.depth_range[view_id] = (float(batch["depth_min"][b]), float(batch["depth_max"][b]))
+            out.scene = str(batch["scene"][b])
+    return out
+
+
+def save_predictions(prediction: ScenePrediction, out: Path) -> None:
+    """``out/depth_est``, ``out/confidence`` (PFM) and ``out/pictures`` (turbo PNG) per view."""
+    import torch
+
+    from mvg.evaluate import save_prediction
+    from mvg.viz import colorize_depth, save_png
+
+    for view_id, view in prediction.views.items():
+        depth = torch.from_numpy(view.depth)
+        conf = torch.from_numpy(view.confidence) if view.confidence is not None else torch.ones_like(depth)
+        save_prediction(out.parent, out.name, view_id, depth, conf)
+        lo, hi = prediction.depth_range[view_id]
+        save_png(out / "pictures" / f"{view_id:08d}.png", colorize_depth(view.depth, lo, hi))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Predict, fuse, write the PLY; print the number of points."""
+    from mvg.checkpoint import load_model
+    from mvg.fusion import fuse_depth_maps, write_ply
+    from mvg.train import build_dataset, resolve_device
+
+    fusion = fusion_config(args)
+    pairs = check_scene(args.scene)
+    ckpt_path = args.ckpt if args.ckpt is not None else packaged_checkpoint(DEMO_CHECKPOINTS["fmvg"])
+    device = resolve_device(args.device)
+    model, checkpoint = load_model(ckpt_path, device)
+    choose_hint_source(args, args.scene)
+    data = data_config(args, checkpoint, args.scene)
+    dataset = build_dataset(data)
+    out = args.out if args.out is not None else args.scene / "mvg"
+    prediction = predict_scene(model, dataset, device=device, workers=args.workers)
+    save_predictions(prediction, out)
+    cloud = fuse_depth_maps(prediction.views, pairs, fusion)
+    write_ply(out / "fused.ply", cloud.points, cloud.colors)
+    print(f"{out / 'fused.ply'}: {len(cloud)} points from {len(prediction.views)} views")
+    return 0

@@ -1,0 +1,173 @@
+"""Checkpoints: round trip, clear errors, and atomicity under a kill during the save."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from mvg.checkpoint import load_checkpoint, load_model, restore_model, rng_state, save_checkpoint, set_rng_state
+from mvg.errors import CheckpointError
+from mvg.models import build_model
+from mvg.modulation import GuidanceConfig
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+TINY = {"num_depths": 4, "feature_base_channels": 2, "reg_base_channels": 2}
+
+
+def _tiny(guided: bool = False, seed: int = 0, **overrides):
+    torch.manual_seed(seed)
+    return build_model("mvsnet", guided=guided, guidance=GuidanceConfig(k=5.0, c=2.0, stages=(1,)), **{**TINY, **overrides})
+
+
+def test_round_trip_rebuilds_the_same_model(tmp_path):
+    model = _tiny(guided=True)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    path = save_checkpoint(
+        tmp_path / "a.pt", model, optimizer=optimizer, step=7, epoch=2, config={"train": {"lr": 1e-3}}, rng=rng_state()
+    )
+    loaded, ckpt = load_model(path, "cpu")
+    assert type(loaded) is type(model) and not loaded.training
+    assert loaded.guided and loaded.guidance == GuidanceConfig(k=5.0, c=2.0, stages=(1,))
+    assert loaded.config == model.config
+    for (k1, v1), (k2, v2) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert k1 == k2 and torch.equal(v1, v2)
+    assert ckpt["step"] == 7 and ckpt["epoch"] == 2 and ckpt["config"] == {"train": {"lr": 1e-3}}
+    assert ckpt["optimizer"]["param_groups"][0]["lr"] == 1e-3
+
+
+def test_rng_state_round_trip():
+    state = rng_state()
+    a = torch.rand(5)
+    set_rng_state(state)
+    assert torch.equal(torch.rand(5), a)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(CheckpointError, match="not found"):
+        load_checkpoint(tmp_path / "nope.pt")
+
+
+@pytest.mark.parametrize("content", [b"", b"garbage" * 100])
+def test_corrupt_file(tmp_path, content):
+    path = tmp_path / "bad.pt"
+    path.write_bytes(content)
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(path)
+
+
+def test_truncated_file(tmp_path):
+    path = save_checkpoint(tmp_path / "a.pt", _tiny())
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match=str(path.name)):
+        load_checkpoint(path)
+
+
+def test_foreign_torch_file(tmp_path):
+    path = tmp_path / "lightning.ckpt"
+    torch.save({"global_step": 3, "state_dict": _tiny().state_dict()}, path)
+    with pytest.raises(CheckpointError, match="not an mvg checkpoint"):
+        load_checkpoint(path)
+
+
+class _Opaque:
+    """An arbitrary Python object: a weights-only load must refuse it."""
+
+
+def test_file_with_arbitrary_objects(tmp_path):
+    path = tmp_path / "pickled.pt"
+    torch.save({"format": "mvg-checkpoint", "thing": _Opaque()}, path)
+    with pytest.raises(CheckpointError, match="holds Python objects beyond tensors"):
+        load_checkpoint(path)
+
+
+def test_checkpoint_of_another_model(tmp_path):
+    path = save_checkpoint(tmp_path / "a.pt", _tiny())
+    with pytest.raises(CheckpointError, match="'mvsnet', expected 'cas_mvsnet'"):
+        load_model(path, "cpu", model_name="cas_mvsnet")
+    with pytest.raises(CheckpointError, match="do not fit"):
+        restore_model(_tiny(feature_base_channels=3), load_checkpoint(path), path=path)
+
+
+_KILLED_SAVE = textwrap.dedent(
+    """
+    import io, os, signal, sys, torch
+    from mvg.checkpoint import save_checkpoint
+    from mvg.models import build_model
+    torch.manual_seed(0)
+    model = build_model("mvsnet", num_depths=4, feature_base_channels=2, reg_base_channels=2)
+    path = sys.argv[1]
+    save_checkpoint(path, model, step=1)          # the previous, complete checkpoint
+    real_save = torch.save
+    def dying_save(obj, f, *args, **kwargs):      # write half of the bytes, then die hard
+        buf = io.BytesIO()
+        real_save(obj, buf, *args, **kwargs)
+        with open(f, "wb") as handle:
+            handle.write(buf.getvalue()[: len(buf.getvalue()) // 2])
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.kill(os.getpid(), signal.SIGKILL)
+    torch.save = dying_save
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    save_checkpoint(path, model, step=2)
+    """
+)
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+
+def test_kill_during_save_leaves_previous_checkpoint(tmp_path):
+    path = tmp_path / "last.pt"
+    proc = subprocess.run([sys.executable, "-c", _KILLED_SAVE, str(path)], env=_env(), capture_output=True, timeout=120)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
+    # the half-written temporary is there, next to an intact previous checkpoint
+    leftovers = [p for p in tmp_path.iterdir() if p.name != "last.pt"]
+    assert leftovers and leftovers[0].stat().st_size > 0
+    ckpt = load_checkpoint(path)
+    assert ckpt["step"] == 1
+    model, _ = load_model(path)
+    reference = _tiny(seed=0)
+    for v1, v2 in zip(model.state_dict().values(), reference.state_dict().values()):
+        assert torch.equal(v1, v2)
+
+
+_SAVE_LOOP = textwrap.dedent(
+    """
+    import sys, torch
+    from mvg.checkpoint import save_checkpoint
+    from mvg.models import build_model
+    model = build_model("mvsnet", num_depths=4, feature_base_channels=2, reg_base_channels=2)
+    big = {"ballast": torch.zeros(4_000_000)}  # 16 MB, so that a kill often lands inside a write
+    step = 0
+    while True:
+        step += 1
+        save_checkpoint(sys.argv[1], model, step=step, extra=big)
+        print(step, flush=True)
+    """
+)
+
+
+def test_kill_at_a_random_moment_of_repeated_saves(tmp_path):
+    path = tmp_path / "last.pt"
+    with subprocess.Popen([sys.executable, "-c", _SAVE_LOOP, str(path)], env=_env(), stdout=subprocess.PIPE) as proc:
+        try:
+            assert proc.stdout is not None
+            first = proc.stdout.readline()  # one complete checkpoint exists
+            assert first.strip() == b"1"
+            time.sleep(0.7)
+        finally:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=60)
+    assert load_checkpoint(path)["step"] >= 1

@@ -1,0 +1,216 @@
+"""The ``mvg`` command line end to end on a tiny synthetic scene, and its handling of bad input."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mvg.cli import main
+from test_train import HEIGHT, TINY_OPTIONS, VIEWS, WIDTH, make_tiny_scene
+
+LOG_LINE = re.compile(r"^[DIWE] mvg[\w.]*: ")
+
+SPEC_KEYS = {
+    *(f"{name}{suffix}" for suffix in ("", "_nonhint") for name in (
+        "err_abs_1", "err_abs_2", "err_abs_3", "err_abs_4", "err_rel_0.01", "err_rel_0.02", "err_rel_0.05", "mae",
+    )),
+    "images",
+}  # fmt: skip
+
+
+def _train_args(scene: Path, out: Path, config: Path, *extra: str) -> list[str]:
+    return [
+        "train", "--config", str(config), "--data", str(scene), "--views", str(VIEWS), "--density", "0.05",
+        "--checkpoint-every", "1", "--log-every", "1", "--device", "cpu", "--out", str(out), *extra,
+    ]  # fmt: skip
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """One intra-op thread: on a shared 2-core machine oversubscription makes tiny nets 5-10x slower."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    """A scene, a model YAML, and a guided run trained for 2 steps through the CLI."""
+    root = tmp_path_factory.mktemp("cli")
+    scene = make_tiny_scene(root / "scene")
+    config = root / "tiny.yaml"
+    config.write_text("model:\n  name: mvsnet\n  options: " + json.dumps(TINY_OPTIONS) + "\n")
+    run = root / "run"
+    assert main(_train_args(scene, run, config, "--guidance", "fmvg", "--iters", "2")) == 0
+    return {"root": root, "scene": scene, "config": config, "run": run, "ckpt": run / "last.pt"}
+
+
+def test_train_writes_checkpoint_log_and_config(workspace):
+    from mvg.checkpoint import load_checkpoint
+    from mvg.config import load_config
+    from mvg.train import read_metrics
+
+    ckpt = load_checkpoint(workspace["ckpt"])
+    assert ckpt["step"] == 2 and ckpt["model"]["name"] == "mvsnet" and ckpt["model"]["guided"]
+    assert ckpt["model"]["config"]["feature_base_channels"] == TINY_OPTIONS["feature_base_channels"]
+    cfg = load_config(workspace["run"] / "config.yaml")
+    assert cfg.data.guidance == "fmvg" and cfg.data.density == 0.05 and cfg.model.options == TINY_OPTIONS
+    assert [r["step"] for r in read_metrics(workspace["run"] / "metrics.csv")] == [1, 2]
+
+
+def test_resume_from_the_command_line(workspace, tmp_path):
+    import shutil
+
+    from mvg.checkpoint import load_checkpoint
+    from mvg.train import read_metrics
+
+    run = tmp_path / "run"
+    shutil.copytree(workspace["run"], run)
+    # the run's config comes from the checkpoint: only the new length is given
+    assert main(["train", "--resume", str(run / "last.pt"), "--iters", "3", "--out", str(run)]) == 0
+    assert load_checkpoint(run / "last.pt")["step"] == 3
+    assert [r["step"] for r in read_metrics(run / "metrics.csv")] == [1, 2, 3]
+    assert main(["train", "--resume", "--out", str(run), "--iters", "3"]) == 0  # already done: no step
+    assert load_checkpoint(run / "last.pt")["step"] == 3
+
+
+def test_eval_json_matches_an_independent_computation(workspace, tmp_path, capsys):
+    from mvg.data.io import read_pfm
+
+    out_json, saved = tmp_path / "m.json", tmp_path / "pred"
+    args = ["eval", "--ckpt", str(workspace["ckpt"]), "--data", str(workspace["scene"]), "--json", str(out_json)]
+    assert main([*args, "--save", str(saved), "--device", "cpu"]) == 0
+    table = capsys.readouterr().out
+    assert "err_abs_1" in table and "non-hint" in table
+    metrics = json.loads(out_json.read_text())
+    assert set(metrics) == SPEC_KEYS
+    assert metrics["images"] == VIEWS
+    scene = workspace["scene"]
+    per_image = {"err_abs_1": [], "err_rel_0.05": [], "mae": []}
+    for vid in range(VIEWS):
+        pred = read_pfm(saved / scene.name / "depth_est" / f"{vid:08d}.pfm")
+        gt = read_pfm(scene / "depths" / f"{vid:08d}.pfm")
+        assert pred.shape == gt.shape == (HEIGHT, WIDTH)
+        err = np.abs(pred - gt)[gt > 0]
+        per_image["err_abs_1"].append(np.mean(err > 1))
+        per_image["err_rel_0.05"].append(np.mean(err / gt[gt > 0] > 0.05))
+        per_image["mae"].append(err.mean())
+    for key, values in per_image.items():
+        assert metrics[key] == pytest.approx(np.mean(values), rel=1e-5, abs=1e-7), key
+    assert all(0 <= metrics[k] <= 1 for k in SPEC_KEYS if k.startswith("err_"))
+
+
+def test_reconstruct_writes_depths_and_the_fused_cloud(workspace, tmp_path):
+    from mvg.data.io import read_cam_file, read_image, read_pfm
+    from mvg.fusion import FusionConfig, ViewDepth, fuse_depth_maps, pairs_from_file, read_ply
+
+    out = tmp_path / "rec"
+    scene = workspace["scene"]
+    args = ["reconstruct", "--scene", str(scene), "--ckpt", str(workspace["ckpt"]), "--out", str(out)]
+    assert main([*args, "--min-confidence", "0", "--min-views", "1", "--device", "cpu"]) == 0
+    points, colors = read_ply(out / "fused.ply")
+    assert len(sorted((out / "pictures").glob("*.png"))) == VIEWS
+    # the same fusion from the written depth maps and the scene's cameras gives the same cloud
+    views = {}
+    for vid in range(VIEWS):
+        cam = read_cam_file(scene / "cams" / f"{vid:08d}_cam.txt")
+        views[vid] = ViewDepth(
+            read_pfm(out / "depth_est" / f"{vid:08d}.pfm"),
+            cam.intrinsics,
+            cam.cam_from_world,
+            confidence=read_pfm(out / "confidence" / f"{vid:08d}.pfm"),
+            image=read_image(scene / "images" / f"{vid:08d}.png"),
+        )
+    cloud = fuse_depth_maps(views, pairs_from_file(scene / "pair.txt"), FusionConfig(min_confidence=0, min_consistent_views=1))
+    assert len(cloud) == len(points) > 0
+    np.testing.assert_allclose(points, cloud.points, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(colors, cloud.colors)
+
+
+def test_demo_with_packaged_checkpoints(workspace, tmp_path, monkeypatch, capsys):
+    ckpts = tmp_path / "ckpts"
+    ckpts.mkdir()
+    (ckpts / "demo-fmvg.pt").write_bytes(workspace["ckpt"].read_bytes())
+    unguided = tmp_path / "unguided"
+    assert main(_train_args(workspace["scene"], unguided, workspace["config"], "--guidance", "none", "--iters", "1")) == 0
+    (ckpts / "demo-none.pt").write_bytes((unguided / "last.pt").read_bytes())
+    monkeypatch.setattr("mvg.commands.reconstruct.checkpoint_dir", lambda: ckpts)
+    capsys.readouterr()
+    out = tmp_path / "demo"
+    args = ["demo", "--out", str(out), "--height", str(HEIGHT), "--width", str(WIDTH), "--scene-views", str(VIEWS)]
+    assert main([*args, "--min-confidence", "0", "--min-views", "1", "--device", "cpu"]) == 0
+    printed = capsys.readouterr().out
+    assert "unguided" in printed and "guided" in printed and "accuracy" in printed
+    for name in ("guided.ply", "unguided.ply", "metrics.json", "scene/pair.txt"):
+        assert (out / name).is_file(), name
+    assert len(list((out / "panels").glob("*.png"))) == VIEWS
+    result = json.loads((out / "metrics.json").read_text())
+    assert set(result["depth"]) == {"guided", "unguided"}
+    assert SPEC_KEYS <= set(result["depth"]["guided"])
+    assert result["depth"]["guided"]["images"] == VIEWS
+
+
+# --- bad input: one line on stderr, exit code 2, no traceback ----------------------------------
+
+
+def _error_lines(capsys) -> list[str]:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return [line for line in err.splitlines() if line and not LOG_LINE.match(line)]
+
+
+def _one_view_scene(root: Path) -> Path:
+    from mvg.data.io import ViewPair, write_pair_file
+
+    scene = make_tiny_scene(root / "one", num_views=2)
+    write_pair_file(scene / "pair.txt", [ViewPair(0, (), ())])
+    return scene
+
+
+@pytest.mark.parametrize(
+    ("case", "message"),
+    [
+        ("missing_ckpt", "checkpoint file not found"),
+        ("corrupt_ckpt", "not a readable checkpoint"),
+        ("other_model", "checkpoint of model 'mvsnet', expected 'cas_mvsnet'"),
+        ("density", r"density: expected a fraction in \[0, 1\], got 1.5"),
+        ("unknown_model", "unknown name 'resnet'"),
+        ("one_view", "at least 2 views"),
+        ("missing_data", "not found"),
+        ("missing_config", "config file not found"),
+        ("bad_threshold", "min_confidence"),
+        ("no_packaged_ckpt", r"demo-none\.pt: packaged checkpoint not found"),
+        ("rgbd_without_poses", "poses: the rgbd layout needs"),
+    ],
+)
+def test_bad_input_is_one_clear_line(case, message, workspace, tmp_path, monkeypatch, capsys):
+    scene, ckpt, config = str(workspace["scene"]), str(workspace["ckpt"]), workspace["config"]
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"\x00not a checkpoint")
+    argv = {
+        "missing_ckpt": ["eval", "--ckpt", str(tmp_path / "nope.pt"), "--data", scene],
+        "corrupt_ckpt": ["eval", "--ckpt", str(corrupt), "--data", scene],
+        "other_model": _train_args(workspace["scene"], tmp_path / "o", config, "--model", "cas_mvsnet", "--init", ckpt),
+        "density": _train_args(workspace["scene"], tmp_path / "d", config, "--density", "1.5"),
+        "unknown_model": _train_args(workspace["scene"], tmp_path / "u", config, "--model", "resnet", "--iters", "1"),
+        "one_view": ["reconstruct", "--scene", str(_one_view_scene(tmp_path)), "--ckpt", ckpt],
+        "missing_data": ["eval", "--ckpt", ckpt, "--data", str(tmp_path / "nothing")],
+        "missing_config": ["train", "--config", str(tmp_path / "no.yaml"), "--data", scene],
+        "bad_threshold": ["reconstruct", "--scene", scene, "--ckpt", ckpt, "--min-confidence", "2"],
+        "no_packaged_ckpt": ["demo", "--out", str(tmp_path / "demo")],
+        "rgbd_without_poses": ["eval", "--ckpt", ckpt, "--data", scene, "--layout", "rgbd"],
+    }[case]
+    monkeypatch.setattr("mvg.commands.reconstruct.checkpoint_dir", lambda: tmp_path / "empty")
+    capsys.readouterr()
+    assert main(argv) == 2
+    lines = _error_lines(capsys)
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"mvg {argv[0]}: error: ")
+    assert re.search(message, lines[0]), lines[0]
