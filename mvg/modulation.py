@@ -156,10 +156,16 @@ def modulation_factor(
         raise ValueError(f"form: expected one of {_FORMS}, got {form!r}")
     hypotheses = hypotheses.detach()
     hints = hints.detach().to(hypotheses.dtype)
-    valid = (hints > 0).to(hypotheses.dtype)
-    gauss = torch.exp(-((hypotheses - hints) ** 2) / (2.0 * torch.as_tensor(width, dtype=hypotheses.dtype) ** 2))
-    peak = k * (1.0 - gauss) if form == "variance" else k * gauss
-    return 1.0 - valid + valid * peak
+    valid = (hints > 0).to(hypotheses.dtype)  # [B, 1, h, w]: small; the per-hypothesis work below
+    # updates one full-size buffer in place (each temporary of that size costs as much as the math).
+    if isinstance(width, torch.Tensor):
+        scale = -0.5 / width.detach().to(hypotheses.dtype).square()
+    else:
+        scale = -0.5 / float(width) ** 2
+    gauss = (hypotheses - hints).square_().mul_(scale).exp_()  # exp(-(z - z*)^2 / (2 c^2))
+    if form == "variance":  # 1 - v + v k (1 - g) = (1 - v + v k) - (v k) g
+        return gauss.mul_(-k * valid).add_(1.0 - valid + k * valid)
+    return gauss.mul_(k * valid).add_(1.0 - valid)  # 1 - v + v k g
 
 
 def modulate_volume(
@@ -170,6 +176,7 @@ def modulate_volume(
     k: float,
     width: float | torch.Tensor,
     form: Form,
+    inplace: bool = False,
 ) -> torch.Tensor:
     """Multiply a cost volume by :func:`modulation_factor`.
 
@@ -177,6 +184,9 @@ def modulate_volume(
         volume: ``[B, C, D, h, w]`` (feature/group channels) or ``[B, D, h, w]``.
         hypotheses: ``[B, D, h, w]`` or broadcastable.
         hints: ``[B, 1, h, w]`` at the volume's resolution.
+        inplace: multiply ``volume`` itself (for a caller that owns it; saves allocating a second
+            volume, which dominates the cost at full size). Autograd still works, and raises if
+            ``volume`` was saved for backward by an earlier operation.
 
     Returns:
         The modulated volume, same shape and dtype as ``volume``.
@@ -189,6 +199,8 @@ def modulate_volume(
     factor = modulation_factor(hypotheses.to(compute_dtype), hints, k=k, width=width, form=form)
     if volume.dim() == 5:
         factor = factor.unsqueeze(1)
+    if inplace:
+        return volume.mul_(factor)
     return (volume * factor).to(volume.dtype)
 
 
@@ -229,6 +241,7 @@ def guide_volume(
     form: Form,
     interval: float | torch.Tensor | None = None,
     depth_range: float | torch.Tensor | None = None,
+    inplace: bool = False,
 ) -> torch.Tensor:
     """What a network calls at a stage: modulate ``volume`` if the stage is guided.
 
@@ -240,6 +253,7 @@ def guide_volume(
         stage: 1-based stage index, coarse to fine.
         form: ``"variance"`` or ``"similarity"``.
         interval, depth_range: see :func:`gaussian_width`.
+        inplace: see :func:`modulate_volume`.
 
     Returns:
         The (possibly) modulated volume.
@@ -248,7 +262,7 @@ def guide_volume(
         return volume
     stage_hints = downsample_hints(hints, tuple(volume.shape[-2:]), config.downsample)
     width = gaussian_width(config, interval=interval, depth_range=depth_range)
-    return modulate_volume(volume, hypotheses, stage_hints, k=config.k, width=width, form=form)
+    return modulate_volume(volume, hypotheses, stage_hints, k=config.k, width=width, form=form, inplace=inplace)
 
 
 __all__ = [

@@ -13,11 +13,12 @@ from torch import nn
 from mvg.modulation import GuidanceConfig
 
 
-def check_batch(batch: Mapping[str, Any]) -> tuple[int, int, int, int]:
+def check_batch(batch: Mapping[str, Any], *, multiple_of: int = 1) -> tuple[int, int, int, int]:
     """Validate the keys every network reads; return ``(B, V, H, W)``.
 
     Expects ``images [B,V,3,H,W]``, ``intrinsics [B,V,3,3]``, ``cam_from_world [B,V,4,4]``,
     ``depth_min [B]``, ``depth_max [B]``, ``depth_values [B,D]``, optional ``hints [B,1,H,W]``.
+    ``multiple_of``: ``H`` and ``W`` must be multiples of it (a network's total stride).
     """
     for key in ("images", "intrinsics", "cam_from_world", "depth_values", "depth_min", "depth_max"):
         if key not in batch:
@@ -28,6 +29,8 @@ def check_batch(batch: Mapping[str, Any]) -> tuple[int, int, int, int]:
     b, v, _, h, w = images.shape
     if v < 2:
         raise ValueError(f"batch['images']: expected at least 2 views (reference + source), got {v}")
+    if h % multiple_of or w % multiple_of:
+        raise ValueError(f"batch['images']: expected H and W divisible by {multiple_of}, got H={h}, W={w}")
     if tuple(batch["intrinsics"].shape) != (b, v, 3, 3):
         raise ValueError(f"batch['intrinsics']: expected [{b}, {v}, 3, 3], got {list(batch['intrinsics'].shape)}")
     if tuple(batch["cam_from_world"].shape) != (b, v, 4, 4):

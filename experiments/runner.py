@@ -1,0 +1,177 @@
+"""Shared driver of the experiment scripts: resumable training rows and cached evaluations.
+
+Every row is trained with ``mvg train`` into ``$MVG_RUNS/<row>`` (default ``runs/`` in the
+repository, git-ignored) and resumed with ``--resume`` when a ``last.pt`` exists, so an interrupted
+script continues where it stopped. Each evaluation is one ``mvg eval --json`` call whose result is
+kept in ``experiments/results/<row>__<test>.json``; a cached result is reused unless the checkpoint
+is newer. The scripts print their tables and write them to docs/RESULTS.md sections.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+RUNS = Path(os.environ.get("MVG_RUNS", REPO / "runs"))
+RESULTS = REPO / "experiments" / "results"
+SHARED_DATA = Path(os.environ.get("MVG_SHARED_DATA", REPO.parent / "shared" / "data"))
+log = logging.getLogger("experiments")
+
+
+@dataclass(frozen=True)
+class Row:
+    """One trained model: ``mvg train`` arguments (without --out/--resume/--init)."""
+
+    name: str
+    train_args: tuple[str, ...]
+    iters: int
+    init: str | None = None  # name of the row whose checkpoint initialises this one (fine-tuning)
+    threads: int = 1
+
+
+@dataclass(frozen=True)
+class Test:
+    """One evaluation set: ``mvg eval`` arguments (without --ckpt/--json)."""
+
+    name: str
+    eval_args: tuple[str, ...]
+    overrides: Mapping[str, Sequence[str]] = field(default_factory=dict)  # per-row extra args
+
+
+def _env(threads: int) -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    return env
+
+
+def _mvg(args: Sequence[str], threads: int) -> None:
+    cmd = [sys.executable, "-m", "mvg", *args]
+    log.info("$ mvg %s", " ".join(args))
+    subprocess.run(cmd, check=True, env=_env(threads), cwd=REPO)
+
+
+def checkpoint_step(path: Path) -> int:
+    import torch
+
+    return int(torch.load(path, map_location="cpu", weights_only=False).get("step", 0))
+
+
+def train(row: Row) -> Path:
+    """Train (or resume) ``row``; return its ``last.pt``."""
+    out = RUNS / row.name
+    last = out / "last.pt"
+    if last.is_file():
+        if checkpoint_step(last) >= row.iters:
+            return last
+        _mvg(["train", "--resume", str(last), "--iters", str(row.iters)], row.threads)
+        return last
+    args = ["train", *row.train_args, "--iters", str(row.iters), "--out", str(out)]
+    if row.init is not None:
+        args += ["--init", str(RUNS / row.init / "last.pt")]
+    _mvg(args, row.threads)
+    return last
+
+
+def evaluate(row: Row, test: Test, *, threads: int = 2) -> dict:
+    """Metrics of ``row``'s checkpoint on ``test`` (cached in experiments/results)."""
+    ckpt = RUNS / row.name / "last.pt"
+    result = RESULTS / f"{row.name}__{test.name}.json"
+    if result.is_file() and ckpt.is_file() and result.stat().st_mtime >= ckpt.stat().st_mtime:
+        return json.loads(result.read_text())
+    if not ckpt.is_file():
+        raise FileNotFoundError(f"{ckpt}: train row {row.name!r} first")
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    extra = list(test.overrides.get(row.name, ()))
+    _mvg(["eval", "--ckpt", str(ckpt), *test.eval_args, *extra, "--json", str(result)], threads)
+    return json.loads(result.read_text())
+
+
+def export_weights(row: Row, dest: Path) -> Path:
+    """Write ``row``'s model without optimizer state (small enough to commit) to ``dest``."""
+    from mvg.checkpoint import load_checkpoint, save_checkpoint
+    from mvg.models import model_from_config
+
+    ckpt = load_checkpoint(RUNS / row.name / "last.pt")
+    model = model_from_config(ckpt["model"])
+    model.load_state_dict(ckpt["state_dict"])
+    save_checkpoint(dest, model, step=ckpt["step"], epoch=ckpt.get("epoch", 0), config=ckpt.get("config"))
+    return dest
+
+
+def hololens_parts(fraction: float = 0.6) -> tuple[Path, Path]:
+    """Split the HoloLens sequence in time: the first ``fraction`` of frames and the rest.
+
+    Returns two RGB-D sequence folders under ``$MVG_RUNS/data`` made of symbolic links to
+    ../shared/data/dvmvs-hololens (no data is copied), with their own poses.txt and keyframe lists,
+    so no frame of the test part is seen during fine-tuning, as reference or as source.
+    """
+    src = SHARED_DATA / "dvmvs-hololens"
+    if not src.is_dir():
+        raise FileNotFoundError(f"{src}: the HoloLens sequence is needed (set MVG_SHARED_DATA)")
+    frames = sorted(p.stem for p in (src / "images").glob("*.png"))
+    poses = (src / "poses.txt").read_text().splitlines()
+    cut = int(round(len(frames) * fraction))
+    parts = {"hololens-finetune": range(0, cut), "hololens-test": range(cut, len(frames))}
+    keyframes = (src / "keyframes" / "keyframe+hololens-dataset+000+nmeas+3").read_text().splitlines()
+    outs = []
+    for name, index_range in parts.items():
+        out = RUNS / "data" / name
+        outs.append(out)
+        if (out / "keyframes.txt").is_file():  # made by an earlier run (the last file written)
+            continue
+        if out.exists():
+            shutil.rmtree(out)
+        for sub in ("images", "depth"):
+            (out / sub).mkdir(parents=True)
+        kept = [frames[i] for i in index_range]
+        for stem in kept:
+            for sub in ("images", "depth"):
+                (out / sub / f"{stem}.png").symlink_to(src / sub / f"{stem}.png")
+        (out / "poses.txt").write_text("\n".join(poses[i] for i in index_range) + "\n")
+        shutil.copy(src / "K.txt", out / "K.txt")
+        kept_set = set(kept)
+        lines = [line for line in keyframes if line.split() and all(_stem(t) in kept_set for t in line.split())]
+        (out / "keyframes.txt").write_text("\n".join(lines) + "\n")
+    return outs[0], outs[1]
+
+
+def _stem(token: str) -> str:
+    return Path(token).stem
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    def fmt(value: object) -> str:
+        return f"{value:.4f}" if isinstance(value, float) else str(value)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def write_results_section(title: str, body: str) -> None:
+    """Replace (or append) the section ``## title`` of docs/RESULTS.md."""
+    from mvg.fsutil import atomic_write_text
+
+    path = REPO / "docs" / "RESULTS.md"
+    text = path.read_text() if path.is_file() else "# Results\n"
+    marker = f"## {title}\n"
+    section = f"{marker}\n{body.strip()}\n\n"
+    if marker in text:
+        head, rest = text.split(marker, 1)
+        nxt = rest.find("\n## ")
+        text = head + section + (rest[nxt + 1 :] if nxt >= 0 else "")
+    else:
+        text = text.rstrip() + "\n\n" + section
+    atomic_write_text(path, text)
+
+
+def configure_logging() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")

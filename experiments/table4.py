@@ -1,0 +1,111 @@
+"""Paper Table 4/5b at CPU scale: networks unguided vs -fmvg, trained on synthetic scenes.
+
+Protocol (the same for every row):
+
+1. ``mvg synth`` scenes at 128x160 (our stand-in for BlendedMVG; generated once into
+   ``$MVG_RUNS/data/synth128``), 5 views, 3 % hints, Adam with a constant learning rate of 1e-3.
+2. Test on the HoloLens frames of ../shared/data without fine-tuning (sensor depth as ground truth,
+   hints sampled from it; the paper's DTU-generalisation protocol): the last 40 % of the sequence,
+   resized to 128x192, keyframe lists with 3 sources.
+3. Fine-tune on the first 60 % of the sequence and test again on the same last 40 % (Table 5b).
+
+Usage::
+
+    python experiments/table4.py [--models cas_mvsnet ...] [--iters 1500] [--finetune-iters 300]
+
+Rows are resumable (see experiments/runner.py). The CAS-MVSNet rows feed the shipped checkpoints
+``checkpoints/cas_mvsnet-{none,fmvg}.pt`` (fine-tuned) and ``mvg/checkpoints/demo-{none,fmvg}.pt``
+(synthetic only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+
+from runner import REPO, RUNS, Row, Test, configure_logging, evaluate, export_weights, hololens_parts, markdown_table
+from runner import train, write_results_section
+
+METRICS = ("err_rel_0.01", "err_rel_0.02", "err_rel_0.05", "mae", "err_rel_0.02_nonhint", "mae_nonhint")
+
+
+def synth_data() -> str:
+    root = RUNS / "data" / "synth128"
+    if not (root / "train.txt").is_file():
+        subprocess.run(
+            [sys.executable, "-m", "mvg", "synth", "--out", str(root), "--scenes", "64", "--views", "8",
+             "--height", "128", "--width", "160", "--seed", "2026"],
+            check=True, cwd=REPO,
+        )  # fmt: skip
+    return str(root)
+
+
+def rows(model: str, guidances: list[str], iters: int, finetune_iters: int, finetune_root: str, data: str) -> list[Row]:
+    out = []
+    for guidance in guidances:
+        base = Row(
+            f"t4-{model}-{guidance}",
+            ("--model", model, "--guidance", guidance, "--data", data, "--views", "5", "--density", "0.03",
+             "--lr", "1e-3", "--workers", "1", "--checkpoint-every", "100", "--log-every", "25"),
+            iters,
+        )  # fmt: skip
+        tune = Row(
+            f"t5b-{model}-{guidance}",
+            ("--model", model, "--guidance", guidance, "--data", finetune_root, "--layout", "rgbd",
+             "--poses", "world_from_cam", "--depth-scale", "1000", "--views", "4", "--density", "0.03",
+             "--lr", "1e-3", "--workers", "1", "--checkpoint-every", "100", "--log-every", "25",
+             "--set", "data.options.keyframes=keyframes.txt", "--set", "data.options.height=128",
+             "--set", "data.options.width=192"),
+            finetune_iters,
+            init=base.name,
+        )  # fmt: skip
+        out += [base, tune]
+    return out
+
+
+def hololens_test(test_root: str) -> Test:
+    return Test(
+        "hololens-test",
+        ("--data", test_root, "--layout", "rgbd", "--poses", "world_from_cam", "--depth-scale", "1000",
+         "--views", "4", "--density", "0.03", "--seed", "0", "--data-option", "keyframes=keyframes.txt",
+         "--data-option", "height=128", "--data-option", "width=192"),
+    )  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--models", nargs="+", default=["cas_mvsnet"])
+    parser.add_argument("--iters", type=int, default=1500)
+    parser.add_argument("--finetune-iters", type=int, default=300)
+    parser.add_argument("--guidance", nargs="+", default=["none", "fmvg"], help="rows to run (one process each)")
+    parser.add_argument("--train-only", action="store_true")
+    args = parser.parse_args(argv)
+    configure_logging()
+    data = synth_data()
+    finetune_root, test_root = (str(p) for p in hololens_parts(0.6))
+    test = hololens_test(test_root)
+    synth_test = Test("synth-test", ("--data", data, "--split", "test", "--views", "5", "--seed", "0"))
+    table = []
+    for model in args.models:
+        for row in rows(model, args.guidance, args.iters, args.finetune_iters, finetune_root, data):
+            train(row)
+            if args.train_only:
+                continue
+            tests = [test] if row.name.startswith("t5b") else [synth_test, test]
+            for t in tests:
+                metrics = evaluate(row, t)
+                table.append([row.name, t.name, *(metrics[m] for m in METRICS)])
+        if model == "cas_mvsnet" and not args.train_only:
+            for guidance in args.guidance:
+                export_weights(Row(f"t5b-{model}-{guidance}", (), 0), REPO / "checkpoints" / f"{model}-{guidance}.pt")
+                export_weights(Row(f"t4-{model}-{guidance}", (), 0), REPO / "mvg" / "checkpoints" / f"demo-{guidance}.pt")
+    if table:
+        body = markdown_table(["row", "test", *METRICS], table)
+        print(body)
+        write_results_section("Table 4 / 5b: unguided vs fmvg, synthetic training, HoloLens test", body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

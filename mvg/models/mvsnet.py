@@ -1,0 +1,145 @@
+"""MVSNet (Yao et al., "MVSNet: Depth Inference for Unstructured Multi-view Stereo", ECCV 2018).
+
+A stride-4 2-D feature network (8-16-32 channels), one variance volume over the batch's
+``depth_values`` at 1/4 resolution, a 3-D U-Net regulariser, ``softmax(-cost)`` and soft-argmin
+depth, photometric confidence, and a bilinear x4 upsampling of depth and confidence to the input
+resolution (no refinement network, as trained by the guided-MVS authors). The guided variant
+modulates the volume (its only stage, index 1) before regularisation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from mvg.geometry import scale_intrinsics
+from mvg.models.base import MVSModel, check_batch
+from mvg.models.common import stage_loss, uniform_hypotheses, upsample_map
+from mvg.models.costvolume import CostRegNet, geometry_dtype, regress_depth, variance_volume
+from mvg.models.layers import ConvBnReLU
+from mvg.modulation import GuidanceConfig, guide_volume
+
+#: Downscale factor of the feature maps and the cost volume.
+STRIDE = 4
+
+
+class FeatureNet(nn.Module):
+    """MVSNet's feature extractor: 8 conv layers, two of them stride 2 (5x5).
+
+    Args:
+        base_channels: channels at full resolution (8); ``2 base`` at 1/2 and ``4 base`` out.
+
+    Shapes: ``[N, 3, H, W] -> [N, 4 base, H/4, W/4]``.
+    """
+
+    def __init__(self, base_channels: int = 8) -> None:
+        super().__init__()
+        if base_channels < 1:
+            raise ValueError(f"base_channels: expected >= 1, got {base_channels}")
+        b = base_channels
+        self.out_channels = 4 * b
+        self.layers = nn.Sequential(
+            ConvBnReLU(3, b),
+            ConvBnReLU(b, b),
+            ConvBnReLU(b, 2 * b, 5, 2),
+            ConvBnReLU(2 * b, 2 * b),
+            ConvBnReLU(2 * b, 2 * b),
+            ConvBnReLU(2 * b, 4 * b, 5, 2),
+            ConvBnReLU(4 * b, 4 * b),
+            nn.Conv2d(4 * b, 4 * b, 3, padding=1),
+        )
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(f"images: expected [N, 3, H, W], got {list(images.shape)}")
+        return self.layers(images)
+
+
+class MVSNet(MVSModel):
+    """MVSNet with an optional guided variant (one stage, at 1/4 resolution)."""
+
+    name: ClassVar[str] = "mvsnet"
+    num_stages: ClassVar[int] = 1
+
+    @dataclass(frozen=True)
+    class Config:
+        """Architecture.
+
+        Attributes:
+            num_depths: None sweeps the batch's ``depth_values`` (the paper's experiments use 128);
+                an integer resamples ``num_depths`` planes uniformly over ``[depth_min, depth_max)``.
+            feature_base_channels: feature channels at full resolution (8, giving 32 out).
+            reg_base_channels: first-level channels of the 3-D U-Net (8).
+            loss_stage: ``"1"`` (smooth L1 on the upsampled depth, as the guided-MVS authors
+                trained) or ``"4"`` (on the 1/4-resolution depth, as Yao et al.).
+        """
+
+        num_depths: int | None = None
+        feature_base_channels: int = 8
+        reg_base_channels: int = 8
+        loss_stage: str = "1"
+
+        def __post_init__(self) -> None:
+            if self.num_depths is not None and int(self.num_depths) < 2:
+                raise ValueError(f"num_depths: expected None or >= 2, got {self.num_depths}")
+            if self.feature_base_channels < 1 or self.reg_base_channels < 1:
+                raise ValueError(
+                    "feature_base_channels, reg_base_channels: expected >= 1, got "
+                    f"{self.feature_base_channels}, {self.reg_base_channels}"
+                )
+            if self.loss_stage not in ("1", "4"):
+                raise ValueError(f"loss_stage: expected '1' or '4', got {self.loss_stage!r}")
+
+    def __init__(self, config: Config, *, guided: bool = False, guidance: GuidanceConfig | None = None) -> None:
+        super().__init__(config, guided=guided, guidance=guidance)
+        self.feature = FeatureNet(config.feature_base_channels)
+        self.regularizer = CostRegNet(self.feature.out_channels, config.reg_base_channels)
+
+    def hypotheses(self, batch: Mapping[str, Any], like: torch.Tensor) -> torch.Tensor:
+        """The ``[B, D]`` planes swept: the batch's ``depth_values`` or ``Config.num_depths`` resampled
+        (on the device of ``like``, in at least float32)."""
+        geometry = {"device": like.device, "dtype": geometry_dtype(like.dtype)}
+        if self.config.num_depths is None:
+            planes = batch["depth_values"].to(**geometry)
+        else:
+            planes = uniform_hypotheses(
+                batch["depth_min"].to(**geometry), batch["depth_max"].to(**geometry), int(self.config.num_depths)
+            )
+        if planes.shape[1] < 2:
+            raise ValueError(f"batch['depth_values']: expected at least 2 hypotheses, got {planes.shape[1]}")
+        return planes
+
+    def forward(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+        """See :class:`mvg.models.base.MVSModel`; ``stage_depths`` has keys ``"4"`` and ``"1"``."""
+        b, v, height, width = check_batch(batch, multiple_of=STRIDE)
+        images = batch["images"]
+        planes = self.hypotheses(batch, images)
+        features = self.feature(images.flatten(0, 1)).unflatten(0, (b, v))
+        intrinsics = scale_intrinsics(batch["intrinsics"].to(planes), 1.0 / STRIDE)
+        volume = variance_volume(features, intrinsics, batch["cam_from_world"].to(planes), planes)
+        volume = guide_volume(
+            volume,
+            planes[:, :, None, None],
+            self.hints(batch),
+            config=self.guidance,
+            stage=1,
+            form="variance",
+            inplace=True,  # the volume is ours: no second full-size allocation
+            interval=(planes[:, -1] - planes[:, 0]) / (planes.shape[1] - 1),
+            depth_range=(batch["depth_max"] - batch["depth_min"]).to(planes),
+        )
+        result = regress_depth(self.regularizer(volume), planes)
+        depth = upsample_map(result.depth, (height, width))
+        confidence = upsample_map(result.confidence, (height, width))
+        return {"depth": depth, "confidence": confidence, "stage_depths": {str(STRIDE): result.depth, "1": depth}}
+
+    def loss(self, outputs: Mapping[str, Any], batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Smooth L1 on valid GT at ``Config.loss_stage``."""
+        return stage_loss(outputs["stage_depths"], batch["stages"], {self.config.loss_stage: 1.0})
+
+
+__all__ = ["FeatureNet", "MVSNet"]
