@@ -1,8 +1,9 @@
 """MVSNet, CAS-MVSNet and UCSNet (guided and not) on a hand-built synthetic scene.
 
-The scene: two planes (a slanted background, textured except for a uniform band on the right, and
-a textured fronto-parallel square in front of it) rendered by ray casting into a reference camera
-and source cameras with known poses, so the reference depth is known exactly.
+The scene: a slanted background plane (textured, with a uniform grey band on the right) and a
+textured fronto-parallel square in front of it, optionally with a uniform grey box that only the
+hints reveal and with per-view image noise, ray-cast into a reference camera and source cameras with
+known poses, so the reference depth is known exactly.
 """
 
 from __future__ import annotations
@@ -15,13 +16,13 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import default_collate
 
-from mvg.geometry import scale_intrinsics
+from mvg.geometry import scale_intrinsics, warp_to_reference
 from mvg.models import build_model, model_from_config
 from mvg.models.cascade import StageOutput, upsample_detached
 from mvg.models.common import uniform_hypotheses
 from mvg.models.costvolume import CostRegNet, variance_volume
 from mvg.models.ucsnet import stage_uncertainty
-from mvg.modulation import GuidanceConfig
+from mvg.modulation import GuidanceConfig, downsample_hints
 
 NAMES = ("mvsnet", "cas_mvsnet", "ucsnet")
 CASCADES = ("cas_mvsnet", "ucsnet")
@@ -208,8 +209,6 @@ def test_variance_volume_is_the_variance_of_the_warped_views() -> None:
     intrinsics = scale_intrinsics(sample["intrinsics"].double(), 0.25)
     poses = sample["cam_from_world"].double()
     planes = torch.linspace(DEPTH_MIN, DEPTH_MAX, 5, dtype=torch.float64)[None]
-    from mvg.geometry import warp_to_reference
-
     stack = [features[:, 0].unsqueeze(2).expand(-1, -1, 5, -1, -1)] + [
         warp_to_reference(
             features[:, i], intrinsics[:, i], poses[:, i], intrinsics[:, 0], poses[:, 0], planes, ref_size=(8, 12)
@@ -340,8 +339,6 @@ def test_hints_pull_the_winner_to_the_hint_and_leave_other_pixels_alone(name: st
     with torch.no_grad():
         plain = model(with_hints(batch, torch.zeros_like(batch["hints"])))
         hinted = model(batch)
-    from mvg.modulation import downsample_hints
-
     coarse_hints = downsample_hints(batch["hints"], (8, 12), "sparse")[:, 0]
     has_hint = coarse_hints > 0
     coarse, coarse_plain = hinted["stage_depths"]["4"], plain["stage_depths"]["4"]
