@@ -59,6 +59,8 @@ BENCH_MODELS: dict[str, BenchSpec] = {
     "mvsnet": BenchSpec({}, Anchor(0.338, 2.8, 5.6)),
     "cas_mvsnet": BenchSpec({}, Anchor(0.934, 5.3, 6.8)),
     "ucsnet": BenchSpec({}, Anchor(0.938, 4.9, 6.8)),
+    "patchmatchnet": BenchSpec({}, Anchor(0.222, 1.8, 1.9)),
+    "d2hc_rmvsnet": BenchSpec({}, Anchor(0.199, 5.0, 5.8)),
 }
 
 

@@ -280,10 +280,10 @@ def test_patchmatch_loss_sums_every_iteration(scene: dict) -> None:
 
 
 def test_d2hc_checkpointed_slices_give_the_same_gradients() -> None:
-    scene = plane_batch(num_depths=8)
+    scene = with_hints(plane_batch(num_depths=8), 0.1)
     torch.manual_seed(0)
-    plain = build_model("d2hc_rmvsnet", checkpoint_slices=False).train()
-    light = build_model("d2hc_rmvsnet", checkpoint_slices=True).train()
+    plain = build_model("d2hc_rmvsnet", guided=True, checkpoint_slices=False).train()
+    light = build_model("d2hc_rmvsnet", guided=True, checkpoint_slices=True).train()
     light.load_state_dict(plain.state_dict())
     losses = []
     for model in (plain, light):

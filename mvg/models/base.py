@@ -74,7 +74,9 @@ class MVSModel(nn.Module, abc.ABC):
         hints = batch.get("hints")
         if hints is None:
             return None
-        return hints.to(device=batch["images"].device, dtype=batch["images"].dtype)
+        hints = hints.to(device=batch["images"].device, dtype=batch["images"].dtype)
+        # Only finite, positive depths are hints (the core's convention); inf/NaN become "no hint".
+        return torch.where(torch.isfinite(hints) & (hints > 0), hints, torch.zeros_like(hints))
 
     def config_dict(self) -> dict[str, Any]:
         """Everything :func:`mvg.models.build_model` needs to rebuild this model."""

@@ -185,7 +185,8 @@ class D2HCRMVSNet(MVSModel):
         num_depths: hypotheses; None = the batch's ``depth_values``, otherwise that many planes
             spread uniformly over ``[depth_min, depth_max)``.
         checkpoint_slices: when training, recompute each slice step in the backward pass instead
-            of storing its activations (same gradients, about 1.3x the time, a fraction of the memory).
+            of storing its activations (same gradients, about 1.5x the time of a step, a quarter of
+            the memory at 512x640 and 128 planes).
         """
 
         num_depths: int | None = None
@@ -208,10 +209,8 @@ class D2HCRMVSNet(MVSModel):
 
     def forward(self, batch: Mapping[str, Any]) -> dict[str, Any]:
         """``{"depth": [B,H,W], "confidence": [B,H,W], "stage_depths": {"4": [B,H/4,W/4], "1": [B,H,W]}}``."""
-        b, v, height, width = check_batch(batch)
-        step = 4 * FEATURE_FACTOR
-        if height % step or width % step:
-            raise ValueError(f"batch['images']: D2HC-RMVSNet needs H and W divisible by {step}, got {height}x{width}")
+        # Features at 1/4, and the recurrent U-Net pools them twice more.
+        b, v, height, width = check_batch(batch, multiple_of=4 * FEATURE_FACTOR)
         images = batch["images"]
         dtype, device = images.dtype, images.device
         hypotheses = self._hypotheses(batch, b, dtype, device)  # [B, D]
@@ -288,6 +287,7 @@ class D2HCRMVSNet(MVSModel):
             form="variance",
             interval=interval,
             depth_range=depth_range,
+            inplace=True,  # the slice is a fresh tensor owned here
         ).squeeze(2)
         return self.regularizer(-variance, state)
 

@@ -694,9 +694,7 @@ class PatchmatchNet(MVSModel):
     def forward(self, batch: Mapping[str, Any]) -> dict[str, Any]:
         """``{"depth": [B,H,W], "confidence": [B,H,W], "stage_depths": {"8","4","2","1"},
         "iteration_depths": {"8": [..], "4": [..], "2": [..]}}``."""
-        b, v, height, width = check_batch(batch)
-        if height % 8 or width % 8:
-            raise ValueError(f"batch['images']: PatchmatchNet needs H and W divisible by 8, got {height}x{width}")
+        b, v, height, width = check_batch(batch, multiple_of=STAGE_FACTORS[0])
         images = batch["images"]
         dtype, device = images.dtype, images.device
         depth_min = batch["depth_min"].to(device=device, dtype=dtype).reshape(b)
@@ -810,6 +808,7 @@ class PatchmatchNet(MVSModel):
                 form="similarity",
                 interval=interval,
                 depth_range=depth_max - depth_min,
+                inplace=True,  # the view-weighted mean is a fresh tensor owned here
             )
 
         return guide
