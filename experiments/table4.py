@@ -73,6 +73,26 @@ def hololens_test(test_root: str) -> Test:
     )  # fmt: skip
 
 
+def report() -> int:
+    """Print the table of every cached Table 4/5b result and write it to docs/RESULTS.md."""
+    import json
+
+    from runner import RESULTS
+
+    table = []
+    for path in sorted(RESULTS.glob("t4-*__*.json")) + sorted(RESULTS.glob("t5b-*__*.json")):
+        row, test = path.stem.split("__")
+        metrics = json.loads(path.read_text())
+        table.append([row, test, metrics["images"], *(metrics[m] for m in METRICS)])
+    if not table:
+        print("no results yet")
+        return 1
+    body = markdown_table(["row", "test", "images", *METRICS], table)
+    print(body)
+    write_results_section("Table 4 / 5b: unguided vs fmvg, synthetic training, HoloLens test", body)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--models", nargs="+", default=["cas_mvsnet"])
@@ -80,13 +100,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--finetune-iters", type=int, default=300)
     parser.add_argument("--guidance", nargs="+", default=["none", "fmvg"], help="rows to run (one process each)")
     parser.add_argument("--train-only", action="store_true")
+    parser.add_argument("--report-only", action="store_true", help="only rebuild the table from experiments/results")
     args = parser.parse_args(argv)
     configure_logging()
+    if args.report_only:
+        return report()
     data = synth_data()
     finetune_root, test_root = (str(p) for p in hololens_parts(0.6))
     test = hololens_test(test_root)
     synth_test = Test("synth-test", ("--data", data, "--split", "test", "--views", "5", "--seed", "0"))
-    table = []
     for model in args.models:
         for row in rows(model, args.guidance, args.iters, args.finetune_iters, finetune_root, data):
             train(row)
@@ -94,17 +116,12 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             tests = [test] if row.name.startswith("t5b") else [synth_test, test]
             for t in tests:
-                metrics = evaluate(row, t)
-                table.append([row.name, t.name, *(metrics[m] for m in METRICS)])
+                evaluate(row, t)
         if model == "cas_mvsnet" and not args.train_only:
             for guidance in args.guidance:
                 export_weights(Row(f"t5b-{model}-{guidance}", (), 0), REPO / "checkpoints" / f"{model}-{guidance}.pt")
                 export_weights(Row(f"t4-{model}-{guidance}", (), 0), REPO / "mvg" / "checkpoints" / f"demo-{guidance}.pt")
-    if table:
-        body = markdown_table(["row", "test", *METRICS], table)
-        print(body)
-        write_results_section("Table 4 / 5b: unguided vs fmvg, synthetic training, HoloLens test", body)
-    return 0
+    return report()
 
 
 if __name__ == "__main__":
