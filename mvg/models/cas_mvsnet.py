@@ -20,6 +20,7 @@ from mvg.models.cascade import (
     StageOutput,
     base_interval,
     hypotheses_between,
+    normalize_common_fields,
     stage_tuple,
     uniform_stage_hypotheses,
     upsample_detached,
@@ -57,16 +58,7 @@ class CasMVSNet(CascadeMVSModel):
             if any(d < 2 for d in self.num_depths):
                 raise ValueError(f"num_depths: expected at least 2 hypotheses per stage, got {self.num_depths}")
             object.__setattr__(self, "interval_ratios", stage_tuple("interval_ratios", self.interval_ratios, float))
-            object.__setattr__(
-                self, "reg_base_channels", stage_tuple("reg_base_channels", self.reg_base_channels, int)
-            )
-            object.__setattr__(
-                self,
-                "stage_loss_weights",
-                stage_tuple("stage_loss_weights", self.stage_loss_weights, float, positive=False),
-            )
-            if self.feature_base_channels < 1:
-                raise ValueError(f"feature_base_channels: expected >= 1, got {self.feature_base_channels}")
+            normalize_common_fields(self)
 
     def stage_hypotheses(
         self, stage: int, previous: StageOutput | None, depth_values: torch.Tensor, size: tuple[int, int]

@@ -48,6 +48,22 @@ def stage_tuple(name: str, value: Sequence[Any], kind: type, *, positive: bool =
     return out
 
 
+def normalize_common_fields(config: Any) -> None:
+    """Validate and normalise the fields every cascade ``Config`` shares (in ``__post_init__``).
+
+    ``reg_base_channels`` and ``stage_loss_weights`` become per-stage tuples;
+    ``feature_base_channels`` must be positive.
+    """
+    object.__setattr__(config, "reg_base_channels", stage_tuple("reg_base_channels", config.reg_base_channels, int))
+    object.__setattr__(
+        config,
+        "stage_loss_weights",
+        stage_tuple("stage_loss_weights", config.stage_loss_weights, float, positive=False),
+    )
+    if config.feature_base_channels < 1:
+        raise ValueError(f"feature_base_channels: expected >= 1, got {config.feature_base_channels}")
+
+
 def base_interval(depth_values: torch.Tensor) -> torch.Tensor:
     """The input hypotheses' spacing ``(d_last - d_0) / D`` per sample, ``[B]`` (CasMVSNet's Δ)."""
     return (depth_values[:, -1] - depth_values[:, 0]) / depth_values.shape[1]

@@ -21,6 +21,7 @@ from mvg.models.cascade import (
     StageOutput,
     base_interval,
     hypotheses_between,
+    normalize_common_fields,
     stage_tuple,
     uniform_stage_hypotheses,
     upsample_detached,
@@ -69,16 +70,7 @@ class UCSNet(CascadeMVSModel):
                 raise ValueError(f"lamb: expected a positive uncertainty scale, got {self.lamb}")
             if not (self.min_uncertainty > 0):
                 raise ValueError(f"min_uncertainty: expected a positive floor, got {self.min_uncertainty}")
-            object.__setattr__(
-                self, "reg_base_channels", stage_tuple("reg_base_channels", self.reg_base_channels, int)
-            )
-            object.__setattr__(
-                self,
-                "stage_loss_weights",
-                stage_tuple("stage_loss_weights", self.stage_loss_weights, float, positive=False),
-            )
-            if self.feature_base_channels < 1:
-                raise ValueError(f"feature_base_channels: expected >= 1, got {self.feature_base_channels}")
+            normalize_common_fields(self)
 
     def stage_hypotheses(
         self, stage: int, previous: StageOutput | None, depth_values: torch.Tensor, size: tuple[int, int]
