@@ -11,13 +11,19 @@ import numpy.typing as npt
 
 __version__: str
 
+class SurfaceSettings(TypedDict):
+    window: int
+    gate: float
+    tolerance: float
+    spread_factor: float
+    sigma: float
+    min_extent: float
+
 class FilterSettings(TypedDict):
     window: int
     min_depth_gap: float
     relative_depth_gap: float
-    rounding_ratio: float
-    support: bool
-    support_relative_gap: float
+    surface: SurfaceSettings | None
 
 def sample_hints(
     depth: npt.NDArray[np.float32],  # [B, V, H, W]

@@ -22,11 +22,14 @@ from __future__ import annotations
 import logging
 import numbers
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from mvg import _core
+
+if TYPE_CHECKING:
+    from mvg._core import FilterSettings, SurfaceSettings
 
 __all__ = [
     "aggregate_hints",
@@ -44,10 +47,26 @@ PATTERNS = ("uniform", "grid", "lines")
 DEFAULT_RELATIVE_DEPTH_GAP = 0.02
 #: Zhao's epsilon in raw depth units, as in the authors' code (``compat="reference"``).
 REFERENCE_DEPTH_GAP = 3.0
-#: Threshold of the clean filter's rounding test (see ``mvg_core::filter``): 1 removes a hint
-#: when rounding moved it past a neighbour of different depth along the rounding shift.
-#: Checked on the ICL-NUIM and HoloLens data with ``bench/hint_quality.py``.
-ROUNDING_RATIO = 1.0
+#: Largest filter window (the core keeps one bit per window row in a 64-bit word).
+MAX_WINDOW = 63
+#: Settings of the clean filter's surface test (see :func:`filter_hints`): a projected hint
+#: must agree with a plane (in inverse depth) fitted to the reference view's own hints in the
+#: ``window x window`` box around it that lie within ``gate`` of its depth, weighted by
+#: ``1 / (1 + r^2 / sigma^2)`` at ``r`` pixels, to within ``tolerance`` plus ``spread_factor``
+#: times the fit's relative RMS residual; fewer than 3 samples, or samples spanning less than
+#: ``min_extent`` px^2 across (smallest covariance eigenvalue) or on a line, give their
+#: weighted mean.
+#: Gate and tolerances are fractions of depth, so the setting does not depend on scene units.
+#: Chosen on ICL-NUIM (exact depth) and HoloLens (sensor depth) with
+#: ``bench/hint_quality.py`` and checked on other frames and seeds there.
+SURFACE_TEST: SurfaceSettings = {
+    "window": 15,
+    "gate": 0.10,
+    "tolerance": 0.015,
+    "spread_factor": 0.5,
+    "sigma": 3.0,
+    "min_extent": 0.25,
+}
 
 
 # ----------------------------------------------------------------------------- conversions
@@ -97,7 +116,7 @@ def _like(out: np.ndarray, template: Any) -> Any:
     return out
 
 
-def _shape_str(shape: tuple[int, ...]) -> str:
+def _shape_str(shape: tuple[Any, ...]) -> str:
     return "[" + ", ".join(str(s) for s in shape) + "]"
 
 
@@ -147,8 +166,10 @@ def _check_window(window: Any) -> int:
     if isinstance(window, bool) or not isinstance(window, numbers.Integral):
         raise TypeError(f"window: expected an odd positive integer, got {type(window).__name__}")
     window = int(window)
-    if window < 1 or window % 2 == 0:
-        raise ValueError(f"window: expected an odd positive integer (e.g. 7), got {window}")
+    if window < 1 or window % 2 == 0 or window > MAX_WINDOW:
+        raise ValueError(
+            f"window: expected an odd integer in [1, {MAX_WINDOW}] (e.g. 7), got {window}"
+        )
     return window
 
 
@@ -159,10 +180,16 @@ def _check_choice(name: str, value: Any, choices: tuple[Any, ...]) -> Any:
 
 
 def _filter_settings(
-    compat: str | None, window: Any, min_depth_gap: Any, relative_depth_gap: Any
-) -> dict[str, Any]:
+    compat: str | None,
+    window: Any,
+    min_depth_gap: Any,
+    relative_depth_gap: Any,
+    surface_test: Any,
+) -> FilterSettings:
     """The filter settings the core expects, with the defaults of each mode."""
     window = _check_window(window)
+    if not isinstance(surface_test, bool):
+        raise TypeError(f"surface_test: expected True or False, got {type(surface_test).__name__}")
     if min_depth_gap is not None:
         min_depth_gap = _check_nonnegative(
             "min_depth_gap", min_depth_gap, "a finite depth gap >= 0 in depth units"
@@ -185,20 +212,15 @@ def _filter_settings(
             "window": window,
             "min_depth_gap": REFERENCE_DEPTH_GAP if min_depth_gap is None else min_depth_gap,
             "relative_depth_gap": 0.0,
-            "rounding_ratio": float("inf"),
-            "support": False,
-            "support_relative_gap": 0.0,
+            "surface": None,
         }
     if min_depth_gap is None and relative_depth_gap is None:
         relative_depth_gap = DEFAULT_RELATIVE_DEPTH_GAP
-    relative = 0.0 if relative_depth_gap is None else relative_depth_gap
     return {
         "window": window,
         "min_depth_gap": 0.0 if min_depth_gap is None else min_depth_gap,
-        "relative_depth_gap": relative,
-        "rounding_ratio": ROUNDING_RATIO,
-        "support": True,
-        "support_relative_gap": relative,
+        "relative_depth_gap": 0.0 if relative_depth_gap is None else relative_depth_gap,
+        "surface": SURFACE_TEST.copy() if surface_test else None,
     }
 
 
@@ -295,6 +317,7 @@ def aggregate_hints(
     window: int = 7,
     min_depth_gap: float | None = None,
     relative_depth_gap: float | None = None,
+    surface_test: bool = True,
     compat: str | None = None,
     num_threads: int | None = None,
     return_source: bool = False,
@@ -313,12 +336,15 @@ def aggregate_hints(
         cam_from_world: ``[..,V,4,4]`` rigid world-to-camera poses.
         filter: None, or ``"occlusion"`` to remove hints occluded in the reference view (see
             :func:`filter_hints` for the tests and parameters).
-        window: odd side of the filter's neighbourhood.
-        min_depth_gap: absolute depth gap in depth units. Clean mode default: none.
-            ``compat="reference"`` default: 3.0 (the authors' epsilon).
-        relative_depth_gap: depth gap as a fraction of the farther depth (clean mode). When
-            neither gap is given it is 2 %, which works in any scene unit; when both are
-            given the larger applies.
+        window: odd side (at most 63) of the occlusion test's neighbourhood.
+        min_depth_gap: absolute depth gap of the occlusion test in depth units. Clean mode
+            default: none. ``compat="reference"`` default: 3.0 (the authors' epsilon).
+        relative_depth_gap: the occlusion test's depth gap as a fraction of the farther depth
+            (clean mode). When neither gap is given it is 2 %, which works in any scene unit;
+            when both are given the larger applies.
+        surface_test: clean mode: also run the surface test (:data:`SURFACE_TEST`, relative
+            to depth); False leaves the occlusion test alone. Ignored by
+            ``compat="reference"``.
         compat: None, or ``"reference"`` to reproduce the authors' implementation: projected
             points are clamped onto the image border, the last writer in row-major order wins
             within a view, later views overwrite earlier ones and the reference's own hints,
@@ -334,7 +360,7 @@ def aggregate_hints(
     """
     compat = _check_choice("compat", compat, (None, "reference"))
     filter = _check_choice("filter", filter, (None, "occlusion"))
-    settings = _filter_settings(compat, window, min_depth_gap, relative_depth_gap)
+    settings = _filter_settings(compat, window, min_depth_gap, relative_depth_gap, surface_test)
     num_threads = _check_threads(num_threads)
     arr = _to_numpy(hints, "hints", np.float32)
     if arr.ndim not in (3, 4):
@@ -356,6 +382,7 @@ def aggregate_hints(
     out_shape = arr.shape[:-3] + arr.shape[-2:]
     out = _like(depth.reshape(out_shape), hints)
     if return_source:
+        assert source is not None  # the core returns it when asked
         return out, _like(source.reshape(out_shape), hints)
     return out
 
@@ -369,6 +396,7 @@ def filter_hints(
     window: int = 7,
     min_depth_gap: float | None = None,
     relative_depth_gap: float | None = None,
+    surface_test: bool = True,
     compat: str | None = None,
     num_threads: int | None = None,
     return_source: bool = False,
@@ -376,19 +404,24 @@ def filter_hints(
     """Removes hints of an aggregated reference map that the reference camera cannot see.
 
     Clean mode (after Zhao et al., as the paper intends), on each hint ``p`` measured by a
-    source camera (the reference's own hints are never removed). Two depths differ when they
-    are farther apart than the gap (see :func:`aggregate_hints`); neighbours are the hints in
-    the ``window x window`` box around ``p``.
+    source camera (the reference's own hints are direct measurements and are never removed);
+    both tests see the unfiltered map.
 
-    1. Angle test: ``p`` is removed when a nearer neighbour ``q`` lies on the other side of it
-       in the reference image (column or row) than in azimuth or elevation about the centre
-       of the camera that measured ``p``.
-    2. Rounding test: removed when rounding to the pixel moved ``p`` past a neighbour of
-       different depth (measured along the rounding shift): a point pushed over a depth
-       edge. It needs the sub-pixel positions that only :func:`aggregate_hints` knows, so it
-       runs there (``filter="occlusion"``) and not on a map passed here.
-    3. Support test: removed when the window holds reference hints and none agrees with
-       ``p``, or holds no reference hint but hints of other source views and none agrees.
+    1. Occlusion (angle) test: ``p`` is removed when a neighbour ``q`` in the
+       ``window x window`` box is nearer by more than the gap (see :func:`aggregate_hints`)
+       and lies on the other side of ``p`` in the reference image (column or row) than in
+       azimuth or elevation about the centre of the camera that measured ``p``.
+    2. Surface test (``surface_test``, settings :data:`SURFACE_TEST`): the reference's own
+       hints in a 15 x 15 box that lie within 10 % of ``p``'s depth describe ``p``'s surface;
+       a plane in inverse depth fitted to them (distance-weighted; their mean when fewer
+       than 3 or collinear) must predict ``p``'s depth at its sub-pixel position to within
+       1.5 % plus half the fit's residual spread. A box holding reference hints of which none
+       lies within 10 % also removes ``p``; a box without reference hints leaves it alone.
+       It catches what the occlusion test cannot see: hints a few percent off the surface
+       the reference sees around them (sensor or pose noise on smooth surfaces) and
+       occluded points without a nearer neighbour in the occlusion window. Sub-pixel
+       positions are known only inside :func:`aggregate_hints`; a map passed here is taken
+       at pixel centres.
 
     ``compat="reference"`` runs the authors' variant instead (see :func:`aggregate_hints`),
     which needs only the reference intrinsics and may remove any hint.
@@ -401,14 +434,14 @@ def filter_hints(
         source: ``[..,H,W]`` integer view index of each hint, as returned by
             ``aggregate_hints(..., return_source=True)`` (clean mode; optional in reference
             mode, where it is only passed through).
-        window, min_depth_gap, relative_depth_gap, compat, num_threads, return_source: as in
-            :func:`aggregate_hints`.
+        window, min_depth_gap, relative_depth_gap, surface_test, compat, num_threads,
+            return_source: as in :func:`aggregate_hints`.
 
     Returns:
         Filtered ``[..,H,W]`` float32 hints, and with ``return_source`` ``(hints, source)``.
     """
     compat = _check_choice("compat", compat, (None, "reference"))
-    settings = _filter_settings(compat, window, min_depth_gap, relative_depth_gap)
+    settings = _filter_settings(compat, window, min_depth_gap, relative_depth_gap, surface_test)
     num_threads = _check_threads(num_threads)
     arr = _to_numpy(hints, "hints", np.float32)
     if arr.ndim not in (2, 3):
@@ -460,6 +493,7 @@ def filter_hints(
     )
     out = _like(depth.reshape(arr.shape), hints)
     if return_source:
+        assert out_source is not None  # the core returns it when asked
         return out, _like(out_source.reshape(arr.shape), hints)
     return out
 

@@ -203,10 +203,10 @@ def _shift(x: np.ndarray, oy: int, ox: int, fill) -> np.ndarray:
     return out
 
 
-def filter_clean(depth, source, dx, dy, intrinsics, cam_from_world, *, window=7,
-                 min_depth_gap=0.0, relative_depth_gap=0.02, rounding_ratio=1.0,
-                 support=True, support_relative_gap=None) -> np.ndarray:
-    """Boolean ``[H,W]`` map of the hints the clean filter removes (one sample)."""
+def _occluded(depth, source, dx, dy, intrinsics, cam_from_world, window, min_depth_gap,
+              relative_depth_gap) -> np.ndarray:
+    """The angle test: a nearer neighbour (by more than the gap) in the window whose order in
+    the image disagrees with its order about the centre of the camera that measured ``p``."""
     h, w = depth.shape
     k_inv = np.linalg.inv(intrinsics[0])
     centres = np.array([
@@ -218,44 +218,21 @@ def filter_clean(depth, source, dx, dy, intrinsics, cam_from_world, *, window=7,
     py = vv + dy.astype(np.float64)
     d64 = depth.astype(np.float64)
     pts = [(k_inv[i, 0] * px + k_inv[i, 1] * py + k_inv[i, 2]) * d64 for i in range(3)]
-    is_hit = (depth > 0) & (source > 0)
     c = centres[np.clip(source, 0, None)]
     a = [pts[i] - c[..., i] for i in range(3)]
-    mx, my = -dx.astype(np.float64), -dy.astype(np.float64)
-    shift = np.sqrt(mx * mx + my * my)
     outlier = np.zeros((h, w), bool)
-    has_ref = np.zeros((h, w), bool)
-    ref_agrees = np.zeros((h, w), bool)
-    has_other = np.zeros((h, w), bool)
-    other_agrees = np.zeros((h, w), bool)
-    if support_relative_gap is None:
-        support_relative_gap = relative_depth_gap
     r = window // 2
     for oy in range(-r, r + 1):
         for ox in range(-r, r + 1):
             if oy == 0 and ox == 0:
                 continue
             dq = _shift(depth, oy, ox, 0.0)
-            sq = _shift(source, oy, ox, -1)
-            m = is_hit & (dq > 0)
             dq64 = dq.astype(np.float64)
-            gap = np.maximum(min_depth_gap, relative_depth_gap * np.maximum(depth, dq).astype(np.float64))
-            diff = d64 - dq64
-            differs = np.abs(diff) > gap
-            if support:
-                tol = np.maximum(
-                    min_depth_gap, support_relative_gap * np.maximum(depth, dq).astype(np.float64)
-                )
-                agrees = np.abs(diff) <= tol
-                ref_q = m & (sq == 0)
-                has_ref |= ref_q
-                ref_agrees |= ref_q & agrees
-                other_q = m & (sq > 0) & (sq != source)
-                has_other |= other_q
-                other_agrees |= other_q & agrees
+            gap = np.maximum(min_depth_gap,
+                             relative_depth_gap * np.maximum(depth, dq).astype(np.float64))
+            nearer = (depth > 0) & (dq > 0) & (d64 - dq64 > gap)
             xq = _shift(px, oy, ox, 0.0)
             yq = _shift(py, oy, ox, 0.0)
-            nearer = m & (diff > gap)
             qq = [(k_inv[i, 0] * xq + k_inv[i, 1] * yq + k_inv[i, 2]) * dq64 for i in range(3)]
             b = [qq[i] - c[..., i] for i in range(3)]
             du, dv = -ox, -oy  # u_p - u_q, v_p - v_q
@@ -266,12 +243,75 @@ def filter_clean(depth, source, dx, dy, intrinsics, cam_from_world, *, window=7,
             cy = a[1] * hb - ha * b[1]
             dis_y = (cy < 0) if dv > 0 else (cy > 0) if dv < 0 else np.zeros_like(nearer)
             outlier |= nearer & (dis_x | dis_y)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ahead = ((xq - px) * mx + (yq - py) * my) / shift
-            outlier |= m & differs & (shift > 0) & (ahead > 0) & (shift > rounding_ratio * ahead)
-    if support:
-        outlier |= has_ref & ~ref_agrees
-        outlier |= ~has_ref & has_other & ~other_agrees
+    return outlier
+
+
+def _off_surface(depth, source, dx, dy, *, window, gate, tolerance, spread_factor, sigma,
+                 min_extent) -> np.ndarray:
+    """The surface test: a weighted plane fit, in inverse depth, to the reference's own hints
+    in the window within ``gate`` of ``p``'s depth (their mean when fewer than 3, spanning
+    less than ``min_extent`` px^2 or collinear), evaluated at ``p``'s sub-pixel position. Sums run over the
+    window column by column, top to bottom (the core's order)."""
+    ref = np.where(source == 0, depth, np.float32(0))
+    d64 = depth.astype(np.float64)
+    zero = np.zeros(depth.shape)
+    count = np.zeros(depth.shape, np.int64)
+    seen = np.zeros(depth.shape, bool)
+    sw, sx, sy, sz, sxx, sxy, syy, sxz, syz, szz = (zero.copy() for _ in range(10))
+    r = window // 2
+    for ox in range(-r, r + 1):
+        for oy in range(-r, r + 1):
+            dq = _shift(ref, oy, ox, np.float32(0))
+            valid = dq > 0
+            seen |= valid
+            dq64 = dq.astype(np.float64)
+            take = valid & (np.abs(d64 - dq64) <= gate * np.maximum(depth, dq).astype(np.float64))
+            wq = 1.0 / (1.0 + (ox * ox + oy * oy) / (sigma * sigma))
+            z = 1.0 / np.where(take, dq64, 1.0)
+            count += take
+            sw = np.where(take, sw + wq, sw)
+            sx = np.where(take, sx + wq * ox, sx)
+            sy = np.where(take, sy + wq * oy, sy)
+            sz = np.where(take, sz + wq * z, sz)
+            sxx = np.where(take, sxx + wq * ox * ox, sxx)
+            sxy = np.where(take, sxy + wq * ox * oy, sxy)
+            syy = np.where(take, syy + wq * oy * oy, syy)
+            sxz = np.where(take, sxz + wq * ox * z, sxz)
+            syz = np.where(take, syz + wq * oy * z, syz)
+            szz = np.where(take, szz + wq * z * z, szz)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mx, my, mz = sx / sw, sy / sw, sz / sw
+        cxx = sxx / sw - mx * mx
+        cxy = sxy / sw - mx * my
+        cyy = syy / sw - my * my
+        cxz = sxz / sw - mx * mz
+        cyz = syz / sw - my * mz
+        czz = szz / sw - mz * mz
+        half = (cxx - cyy) * 0.5
+        smallest = (cxx + cyy) * 0.5 - np.sqrt(half * half + cxy * cxy)
+        det = cxx * cyy - cxy * cxy
+        plane = (count >= 3) & (smallest >= min_extent) & (det > 0)
+        bx = np.where(plane, (cyy * cxz - cxy * cyz) / det, 0.0)
+        by = np.where(plane, (cxx * cyz - cxy * cxz) / det, 0.0)
+        fit = mz + bx * (dx.astype(np.float64) - mx) + by * (dy.astype(np.float64) - my)
+        residual = np.fmax(czz - bx * cxz - by * cyz, 0.0)  # NaN-ignoring, as Rust's max
+        deviation = np.abs(d64 * fit - 1.0)
+        spread = np.sqrt(residual) / mz
+        off = deviation > tolerance + spread_factor * spread
+    return seen & ((count == 0) | ((count > 0) & off))
+
+
+def filter_clean(depth, source, dx, dy, intrinsics, cam_from_world, *, window=7,
+                 min_depth_gap=0.0, relative_depth_gap=0.02, surface=None) -> np.ndarray:
+    """Boolean ``[H,W]`` map of the projected hints the clean filter removes (one sample).
+
+    ``surface``: None (the angle test alone) or the surface test's settings (the keys of
+    ``mvg.hints.SURFACE_TEST``)."""
+    is_hit = (depth > 0) & (source > 0)
+    outlier = _occluded(depth, source, dx, dy, intrinsics, cam_from_world, window,
+                        min_depth_gap, relative_depth_gap)
+    if surface is not None:
+        outlier |= _off_surface(depth, source, dx, dy, **surface)
     return outlier & is_hit
 
 

@@ -42,7 +42,8 @@ def random_scene(seed: int, b: int = 2, v: int = 4, h: int = 36, w: int = 48):
     return depth, intrinsics, cam_from_world
 
 
-def reference_pipeline(hints, intrinsics, cam_from_world, *, compat, filt, gap=None):
+def reference_pipeline(hints, intrinsics, cam_from_world, *, compat, filt, gap=None,
+                       surface=True):
     """The numpy reference of aggregate_hints for a ``[B,V,H,W]`` stack."""
     depths, sources = [], []
     for b in range(len(hints)):
@@ -52,7 +53,8 @@ def reference_pipeline(hints, intrinsics, cam_from_world, *, compat, filt, gap=N
             if filt:
                 gaps = {"relative_depth_gap": 0.02} if gap is None else {
                     "min_depth_gap": gap, "relative_depth_gap": 0.0}
-                removed = ref.filter_clean(d, s, dx, dy, k, e, **gaps)
+                removed = ref.filter_clean(d, s, dx, dy, k, e, **gaps,
+                                           surface=H.SURFACE_TEST if surface else None)
                 d, s = np.where(removed, 0, d), np.where(removed, -1, s)
         else:
             d, s = ref.aggregate_authors(hints[b], k, e)
@@ -157,9 +159,113 @@ def test_absolute_and_relative_gaps():
     absolute = H.aggregate_hints(hints, k, e, filter="occlusion", min_depth_gap=0.3)
     want, _ = reference_pipeline(hints, k, e, compat=None, filt=True, gap=0.3)
     np.testing.assert_array_equal(absolute, want)
-    # A huge gap keeps nearly everything that the support test does not remove.
-    loose = H.aggregate_hints(hints, k, e, filter="occlusion", min_depth_gap=100.0)
+    # The gaps belong to the occlusion test: a huge one disables it, and with the surface
+    # test off nothing is removed.
+    loose = H.aggregate_hints(hints, k, e, filter="occlusion", min_depth_gap=100.0,
+                              surface_test=False)
     np.testing.assert_array_equal(loose, H.aggregate_hints(hints, k, e))
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_occlusion_test_alone_matches_the_reference(seed):
+    depth, k, e = random_scene(23 + seed)
+    hints = H.sample_hints(depth, 0.3, seed=seed)
+    got, src = H.aggregate_hints(hints, k, e, filter="occlusion", surface_test=False,
+                                 return_source=True)
+    want, want_src = reference_pipeline(hints, k, e, compat=None, filt=True, surface=False)
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(src, want_src)
+    both = H.aggregate_hints(hints, k, e, filter="occlusion")
+    # The surface test only ever removes more.
+    assert not ((both > 0) & (got == 0)).any()
+    assert (both > 0).sum() < (got > 0).sum()
+
+
+def _smooth_scene(seed: int, b: int = 2, v: int = 4, h: int = 48, w: int = 64):
+    """A slanted plane with two boxes in front (one consistent world), seen by cameras
+    around the reference, with sensor-like noise on the source views' hints."""
+    rng = np.random.default_rng(seed)
+    k = np.array([[0.9 * w, 0, w / 2 - 0.5], [0, 0.9 * w, h / 2 - 0.5], [0, 0, 1.0]])
+    planes = [(np.array([0.2, -0.3, 1.0]), 5.0), (np.array([0, 0, 1.0]), 3.0)]
+    cams = np.zeros((b, v, 4, 4))
+    depth = np.zeros((b, v, h, w), np.float32)
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    for i in range(b):
+        for j in range(v):
+            rot = np.eye(3) if j == 0 else random_rotation(rng, 0.03)
+            centre = np.zeros(3) if j == 0 else rng.normal(0, 0.15, 3)
+            cams[i, j, :3, :3], cams[i, j, :3, 3], cams[i, j, 3, 3] = rot, -rot @ centre, 1
+            rays = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(k).T @ rot
+            best = np.full((h, w), np.inf)
+            for normal, offset in planes:
+                t = (offset - normal @ centre) / (rays @ normal)
+                pts = centre + t[..., None] * rays
+                box = (normal[0] == 0) & (np.abs(pts[..., 0]) < 0.8) & (np.abs(pts[..., 1]) < 0.6)
+                hit = (t > 0) & ((normal[0] != 0) | box)
+                best = np.where(hit & (t < best), t, best)
+            depth[i, j] = np.where(np.isfinite(best), best, 0)
+    return depth, np.broadcast_to(k, (b, v, 3, 3)).copy(), cams
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_surface_test_matches_the_reference_on_smooth_noisy_scenes(seed):
+    depth, k, e = _smooth_scene(seed)
+    clean = H.sample_hints(depth[:, :1], 0.05, seed=seed)
+    noisy = H.sample_hints(depth[:, 1:], 0.05, seed=seed + 10, noise=0.02, outliers=0.02)
+    hints = np.concatenate([clean, noisy], 1)
+    got, src = H.aggregate_hints(hints, k, e, filter="occlusion", return_source=True)
+    want, want_src = reference_pipeline(hints, k, e, compat=None, filt=True)
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(src, want_src)
+    # Noise the occlusion test cannot see: projected hints more than 4 % off the truth are
+    # mostly removed (about 15 % by the occlusion test alone), those within 1 % kept.
+    raw, raw_src = H.aggregate_hints(hints, k, e, return_source=True)
+    angle_only = H.aggregate_hints(hints, k, e, filter="occlusion", surface_test=False)
+    truth = depth[:, 0]
+    judged = (raw > 0) & (raw_src > 0) & (truth > 0)
+    error = np.abs(raw / np.where(truth > 0, truth, 1) - 1)
+    far, near = judged & (error > 0.04), judged & (error < 0.01)
+    assert far.sum() > 40 and near.sum() > 200
+    assert (got[far] == 0).mean() > 0.7
+    assert (got[far] == 0).mean() > 3 * (angle_only[far] == 0).mean()
+    assert (got[near] > 0).mean() > 0.95
+
+
+@pytest.mark.parametrize("surface", [
+    {"window": 9, "gate": 0.3, "tolerance": 0.01, "spread_factor": 2.0, "sigma": 1.5,
+     "min_extent": 1.0},
+    # Degenerate settings: exact planes and collinear samples sit on the thresholds.
+    {"window": 5, "gate": 0.05, "tolerance": 0.0, "spread_factor": 0.0, "sigma": 10.0,
+     "min_extent": 0.0},
+    {"window": 63, "gate": 0.99, "tolerance": 0.015, "spread_factor": 0.5, "sigma": 0.5,
+     "min_extent": 0.25},
+])
+def test_other_surface_settings_match_the_reference(surface, monkeypatch):
+    monkeypatch.setattr(H, "SURFACE_TEST", surface)
+    for seed in (1, 2):
+        depth, k, e = _smooth_scene(seed) if seed % 2 else random_scene(seed)
+        hints = H.sample_hints(depth, 0.2, seed=seed, noise=0.01)
+        got = H.aggregate_hints(hints, k, e, filter="occlusion", window=11)
+        for b in range(len(hints)):
+            d, s, dx, dy = ref.aggregate_clean(hints[b], k[b], e[b])
+            removed = ref.filter_clean(d, s, dx, dy, k[b], e[b], window=11, surface=surface)
+            np.testing.assert_array_equal(got[b], np.where(removed, 0, d))
+
+
+def test_the_filter_does_not_depend_on_scene_units():
+    """Depths and translations scaled by 2^10 (exact in binary floating point): the default
+    (relative) filter keeps exactly the same hints, scaled."""
+    depth, k, e = _smooth_scene(5, b=1)
+    hints = H.sample_hints(depth, 0.08, seed=3, noise=0.01)
+    scaled_e = e.copy()
+    scaled_e[..., :3, 3] *= 1024.0
+    got, src = H.aggregate_hints(hints, k, e, filter="occlusion", return_source=True)
+    got_mm, src_mm = H.aggregate_hints(hints * np.float32(1024), k, scaled_e,
+                                       filter="occlusion", return_source=True)
+    np.testing.assert_array_equal(src_mm, src)
+    np.testing.assert_array_equal(got_mm, got * np.float32(1024))
+    raw = H.aggregate_hints(hints, k, e)
+    assert 0 < (got > 0).sum() < (raw > 0).sum()
 
 
 def test_filter_hints_on_an_aggregated_map():
@@ -169,7 +275,8 @@ def test_filter_hints_on_an_aggregated_map():
     got, got_src = H.filter_hints(agg, k, e, source=src, return_source=True)
     for b in range(len(agg)):
         zero = np.zeros_like(agg[b])
-        removed = ref.filter_clean(agg[b], src[b], zero, zero, k[b], e[b])
+        removed = ref.filter_clean(agg[b], src[b], zero, zero, k[b], e[b],
+                                   surface=H.SURFACE_TEST)
         np.testing.assert_array_equal(got[b], np.where(removed, 0, agg[b]))
         np.testing.assert_array_equal(got_src[b], np.where(removed, -1, src[b]))
     # compat: the same as filtering inside aggregate_hints, with only the reference intrinsics.
@@ -346,6 +453,11 @@ def _bad_calls():
          ValueError, ["window"]),
         ("negative window", lambda: H.aggregate_hints(d, k, e, filter="occlusion", window=-3),
          ValueError, ["window"]),
+        ("window > 63", lambda: H.aggregate_hints(d, k, e, filter="occlusion", window=65),
+         ValueError, ["window", "63"]),
+        ("surface_test not bool", lambda: H.aggregate_hints(d, k, e, filter="occlusion",
+                                                            surface_test="yes"),
+         TypeError, ["surface_test"]),
         ("float window", lambda: H.aggregate_hints(d, k, e, filter="occlusion", window=7.0),
          TypeError, ["window"]),
         ("unknown filter", lambda: H.aggregate_hints(d, k, e, filter="median"), ValueError,

@@ -12,10 +12,11 @@
 
 use rayon::prelude::*;
 
-use crate::camera::{cameras_from_slices, round_pixel, Camera, Projector};
+use crate::bits::RowBits;
+use crate::camera::{cameras_from_slices, round_pixel, round_pixel_parts, Camera, Projector};
 use crate::dims::{for_each_pair, Dims, Exec};
 use crate::error::{check_len, HintError};
-use crate::filter::{filter_clean, filter_reference, FilterParams};
+use crate::filter::{filter_clean, filter_reference, FilterParams, Reference};
 use crate::map::{HintMap, Hit, NONE, REF};
 use crate::sample::{for_each_valid, is_valid};
 
@@ -51,39 +52,63 @@ pub struct Output<'a> {
     pub source: Option<&'a mut [i32]>,
 }
 
-/// Hits of one source view in row-major source order: `(target pixel, hit)`.
-fn project_view(hints: &[f32], proj: &Projector, dims: Dims, view: u16) -> Vec<(u32, Hit)> {
-    let (w, h) = (dims.width, dims.height);
-    let mut hits = Vec::new();
-    for_each_valid(hints, |i, d| {
-        let [x, y, z] = proj.apply((i % w) as f64, (i / w) as f64, f64::from(d));
-        if !(z > 0.0) {
-            return;
-        }
-        let (u, v) = (x / z, y / z);
-        let (ur, vr) = (round_pixel(u), round_pixel(v));
-        if !(ur >= 0.0 && ur < w as f64 && vr >= 0.0 && vr < h as f64) {
-            return;
-        }
-        let zf = z as f32;
-        if !is_valid(zf) {
-            return;
-        }
-        let target = (vr as usize * w + ur as usize) as u32;
-        hits.push((
-            target,
-            Hit {
+/// Calls `f` with every hit of one source view (`hints`, one map) that lands inside the
+/// reference image in front of the camera, in row-major source order.
+#[inline]
+fn project_view(hints: &[f32], proj: &Projector, dims: Dims, view: u16, mut f: impl FnMut(Hit)) {
+    let (w, h) = (dims.width as i64, dims.height as i64);
+    for (row, values) in hints.chunks_exact(dims.width).enumerate() {
+        let y = row as f64;
+        for_each_valid(values, |col, d| {
+            let [x, y, z] = proj.apply(col as f64, y, f64::from(d));
+            if !(z > 0.0) {
+                return;
+            }
+            let (u, v) = (x / z, y / z);
+            // Rounded (integer, float); NaN, inf and huge values are outside the image.
+            let (Some((ui, ur)), Some((vi, vr))) = (round_pixel_parts(u), round_pixel_parts(v))
+            else {
+                return;
+            };
+            if !((0..w).contains(&ui) && (0..h).contains(&vi)) {
+                return;
+            }
+            let zf = z as f32;
+            if !is_valid(zf) {
+                return;
+            }
+            f(Hit {
+                target: (vi * w + ui) as u32,
                 z: zf,
-                view,
                 dx: (u - ur) as f32,
                 dy: (v - vr) as f32,
-            },
-        ));
-    });
-    hits
+                view,
+            });
+        });
+    }
+}
+
+/// Offers `hit` to the map under construction: it takes its pixel unless the pixel holds a
+/// reference hint or a projected hint that is at least as near.
+#[inline]
+fn offer(tags: &mut [u32], depth: &mut [f32], hits: &mut Vec<Hit>, hit: Hit) {
+    let t = hit.target as usize;
+    let cur = tags[t];
+    // `depth[t]` is the depth of the hit that holds the pixel.
+    if cur == REF || (cur != NONE && !(hit.z < depth[t])) {
+        return;
+    }
+    tags[t] = hits.len() as u32;
+    depth[t] = hit.z;
+    hits.push(hit);
 }
 
 /// Clean aggregation of one sample into `depth` (one map), returning the map.
+///
+/// Hits are offered view by view in row-major source order and only a strictly nearer one
+/// replaces a holder, so the winner of a pixel is the minimum over (depth, view, source
+/// index) whatever the scheduling; the parallel path projects the views concurrently and
+/// offers their hits in the same order.
 fn aggregate_clean<'a>(
     hints: &[f32],
     cams: &[Camera],
@@ -92,37 +117,38 @@ fn aggregate_clean<'a>(
     depth: &'a mut [f32],
 ) -> HintMap<'a> {
     let n = dims.pixels();
-    let project = |v: usize| {
-        let proj = Projector::new(&cams[0], &cams[v]);
-        project_view(&hints[v * n..(v + 1) * n], &proj, dims, v as u16)
-    };
-    let per_view: Vec<Vec<(u32, Hit)>> = match exec {
-        Exec::Serial => (1..dims.views).map(project).collect(),
-        Exec::Parallel => (1..dims.views).into_par_iter().map(project).collect(),
-    };
-    let mut tags = vec![NONE; n];
-    let total = per_view.iter().map(Vec::len).sum();
-    let mut hits: Vec<Hit> = Vec::with_capacity(total);
-    let mut targets: Vec<u32> = Vec::with_capacity(total);
-    // Minimum over (z, view, row-major index): views are concatenated in order and a hit only
-    // replaces a strictly farther one, so the winner is the same whatever the scheduling.
-    for (target, hit) in per_view.into_iter().flatten() {
-        let t = target as usize;
-        let cur = tags[t];
-        if cur == NONE || hit.z < hits[cur as usize].z {
-            tags[t] = hits.len() as u32;
+    // Two branch-free passes (they vectorise): the reference's hints, then their tags.
+    for (o, &r) in depth.iter_mut().zip(&hints[..n]) {
+        *o = if (r > 0.0) & (r <= f32::MAX) { r } else { 0.0 };
+    }
+    let mut tags: Vec<u32> = depth
+        .iter()
+        .map(|&d| if d > 0.0 { REF } else { NONE })
+        .collect();
+    let mut hits: Vec<Hit> = Vec::new();
+    let source = |v: usize| &hints[v * n..(v + 1) * n];
+    match exec {
+        Exec::Serial => {
+            for v in 1..dims.views {
+                let proj = Projector::new(&cams[0], &cams[v]);
+                project_view(source(v), &proj, dims, v as u16, |hit| {
+                    offer(&mut tags, depth, &mut hits, hit)
+                });
+            }
         }
-        hits.push(hit);
-        targets.push(target);
-    }
-    let reference = &hints[..n];
-    for (o, &r) in depth.iter_mut().zip(reference) {
-        *o = if is_valid(r) { r } else { 0.0 };
-    }
-    for_each_valid(reference, |p, _| tags[p] = REF);
-    for (i, (&t, hit)) in targets.iter().zip(&hits).enumerate() {
-        if tags[t as usize] == i as u32 {
-            depth[t as usize] = hit.z;
+        Exec::Parallel => {
+            let per_view: Vec<Vec<Hit>> = (1..dims.views)
+                .into_par_iter()
+                .map(|v| {
+                    let proj = Projector::new(&cams[0], &cams[v]);
+                    let mut out = Vec::new();
+                    project_view(source(v), &proj, dims, v as u16, |hit| out.push(hit));
+                    out
+                })
+                .collect();
+            for hit in per_view.into_iter().flatten() {
+                offer(&mut tags, depth, &mut hits, hit);
+            }
         }
     }
     HintMap {
@@ -195,10 +221,11 @@ fn aggregate_reference<'a>(
                 depth[t] = z;
                 tags[t] = hits.len() as u32;
                 hits.push(Hit {
+                    target: t as u32,
                     z,
-                    view: v as u16,
                     dx: 0.0,
                     dy: 0.0,
+                    view: v as u16,
                 });
             }
             writer[t] = None;
@@ -249,7 +276,16 @@ pub fn aggregate_hints(
         };
         if let Some(f) = &params.filter {
             let removed = match params.mode {
-                Mode::Clean => filter_clean(&map, sample_cams, f, exec),
+                Mode::Clean => {
+                    // The reference's hints are those of the input's view 0.
+                    let values = &sample_hints[..n];
+                    let bits = RowBits::of_hints(values, dims.width);
+                    let reference = Reference {
+                        values,
+                        bits: &bits,
+                    };
+                    filter_clean(&map, reference, sample_cams, f, exec)
+                }
                 Mode::Reference => filter_reference(map.depth, &sample_cams[0], map.width, f),
             };
             map.remove(&removed);

@@ -167,10 +167,36 @@ impl Projector {
     }
 }
 
+/// 1.5 * 2^52: adding it to a value below 2^51 in magnitude rounds the value to an integer
+/// (in the default rounding mode, ties to even as the constant is even), which then sits in
+/// the low bits of the sum.
+const SHIFT: f64 = 6_755_399_441_055_744.0;
+/// 2^51.
+const LIMIT: f64 = 2_251_799_813_685_248.0;
+
 /// Round half to even (as numpy's `round`), the pixel a projected point lands on.
+///
+/// Below 2^51 in magnitude this adds and subtracts `SHIFT`, without a libm call on CPUs
+/// without SSE4.1; larger values, NaN and inf take `f64::round_ties_even`.
 #[inline]
 pub fn round_pixel(v: f64) -> f64 {
-    v.round_ties_even()
+    if v.abs() < LIMIT {
+        (v + SHIFT) - SHIFT
+    } else {
+        v.round_ties_even()
+    }
+}
+
+/// `(round_pixel(v) as i64, round_pixel(v))` when `|v| < 2^51`, else `None` (NaN, inf, or far
+/// outside any image): the integer is read from the bits of `v + SHIFT`, with no float-to-int
+/// conversion.
+#[inline]
+pub fn round_pixel_parts(v: f64) -> Option<(i64, f64)> {
+    if !(v.abs() < LIMIT) {
+        return None;
+    }
+    let t = v + SHIFT;
+    Some(((t.to_bits() as i64) - (SHIFT.to_bits() as i64), t - SHIFT))
 }
 
 #[cfg(test)]
@@ -217,6 +243,48 @@ mod tests {
         let mut inf = eye4();
         inf[3] = f64::INFINITY;
         assert!(pose_from_slice(&inf, 0, 0).is_err());
+    }
+
+    #[test]
+    fn round_pixel_is_round_half_to_even() {
+        let cases = [
+            (0.5, 0.0),
+            (1.5, 2.0),
+            (2.5, 2.0),
+            (-0.5, 0.0),
+            (-1.5, -2.0),
+            (-2.5, -2.0),
+            (0.49999999999999994, 0.0),
+            (639.5, 640.0),
+            (638.5, 638.0),
+            (1e300, 1e300),
+            (-4503599627370497.0, -4503599627370497.0),
+        ];
+        for (v, want) in cases {
+            assert_eq!(round_pixel(v), want, "{v}");
+            assert_eq!(round_pixel(v), v.round_ties_even(), "{v}");
+        }
+        for (v, _) in cases {
+            match round_pixel_parts(v) {
+                Some((i, r)) => {
+                    assert_eq!((i as f64, r), (v.round_ties_even(), v.round_ties_even()))
+                }
+                None => assert!(v.abs() >= 2f64.powi(51)),
+            }
+        }
+        assert_eq!(round_pixel_parts(-2.5), Some((-2, -2.0)));
+        assert_eq!(round_pixel_parts(f64::NAN), None);
+        assert!(round_pixel(f64::NAN).is_nan());
+        assert_eq!(round_pixel(f64::INFINITY), f64::INFINITY);
+        let mut x = -3000.0;
+        while x < 3000.0 {
+            assert_eq!(round_pixel(x), x.round_ties_even(), "{x}");
+            assert_eq!(
+                round_pixel_parts(x).map(|(i, _)| i as f64),
+                Some(x.round_ties_even())
+            );
+            x += 0.123_456_789;
+        }
     }
 
     #[test]

@@ -1,62 +1,164 @@
 //! Occlusion filtering of an aggregated reference map.
 //!
-//! Clean mode, [`filter_clean`], runs three tests on every projected hint `p` (measured by
-//! source camera `s`; the reference's own hints are direct measurements and are never
-//! removed). Neighbours `q` are the hints in the `window x window` box around `p`, and two
-//! depths differ when `|d_p - d_q| > max(min_depth_gap, relative_depth_gap * max(d_p, d_q))`.
+//! Clean mode (`filter_clean`) tests every projected hint `p` (depth `d_p`, measured by
+//! source camera `s`); the reference's own hints are direct measurements and are never
+//! removed. All tests see the unfiltered map, so the result does not depend on the order in
+//! which hints are visited.
 //!
-//! 1. **Angle test** (Zhao et al., as intended): `p` is occluded when a neighbour `q` is nearer
-//!    and the order of `p` and `q` in the reference image (column, row) disagrees with their
-//!    order in azimuth or elevation about the centre of camera `s` (directions expressed in the
-//!    reference camera's axes).
-//! 2. **Rounding test**: aggregation rounds each projected point to a pixel, which can push a
-//!    point over a depth edge. With `m` the shift rounding applied and `q` a neighbour whose
-//!    depth differs, lying a distance `t` ahead of `p`'s true position along `m`, the pixel
-//!    centre lies past the edge with a probability of about `|m| / t`; `p` is removed when that
-//!    exceeds `rounding_ratio` (default 1: rounding moved `p` past `q` along `m`).
-//! 3. **Support test**: `p` must agree (depths within `support_relative_gap`, by default the
-//!    relative gap) with at least one reference hint
-//!    in its window, or, when the window holds no reference hint, with at least one hint from
-//!    another source view. A window without such hints leaves `p` untested.
+//! 1. **Angle test** (Zhao et al., as intended): `p` is occluded when a neighbour `q` in the
+//!    `window x window` box is nearer by more than the gap,
+//!    `d_p - d_q > max(min_depth_gap, relative_depth_gap * d_p)`, and the order of `p` and `q`
+//!    in the reference image (column, row) disagrees with their order in azimuth or elevation
+//!    about the centre of camera `s` (directions in the reference camera's axes, from the
+//!    sub-pixel positions of both hints).
+//! 2. **Surface test** ([`SurfaceParams`], scale-free): `p` must lie on the surface that the
+//!    reference view's own hints describe around it. The reference hints `q` in the
+//!    `surface.window` box within `gate` of `p` (`|d_p - d_q| <= gate * max(d_p, d_q)`) are
+//!    taken as samples of `p`'s surface; a plane in inverse depth (exact for planar surfaces
+//!    under a pinhole camera) is fitted to them by least squares with weights
+//!    `1 / (1 + |o|^2 / sigma^2)` (`o` the pixel offset from `p`), or their weighted mean when
+//!    fewer than 3 or too close to a line (smallest eigenvalue of the weighted covariance of
+//!    their offsets below `min_extent` px^2, or a singular covariance). `p` is removed when
+//!    `|d_p * fit(p) - 1| > tolerance + spread_factor * spread`, with `fit(p)` the fitted
+//!    inverse depth at `p`'s sub-pixel position and `spread` the fit's weighted RMS residual
+//!    relative to the mean inverse depth (a rough surface earns a looser test). A window that
+//!    holds reference hints but none within the gate removes `p` (nothing it sees supports
+//!    `p`); a window without reference hints leaves `p` untested.
 //!
-//! Reference mode, [`filter_reference`], is the authors' port of Zhao's `outlier_removal_mask`.
+//! The fit's sums run over the window column by column (left to right), top to bottom within
+//! a column, and `tests/hints_reference.py` sums in the same order, so the two agree to the
+//! bit. Windows hold at most 63 rows: the sweep keeps one bit per window row.
+//!
+//! Reference mode ([`filter_reference`]) is the authors' port of Zhao's `outlier_removal_mask`.
 
 use rayon::prelude::*;
 
+use crate::bits::{Band, RowBits, MAX_WINDOW};
 use crate::camera::{Camera, Projector};
 use crate::dims::Exec;
 use crate::error::HintError;
-use crate::map::{HintMap, NONE, REF};
-use crate::sample::{for_each_valid, valid_mask};
+use crate::map::{HintMap, Hit};
+
+/// Parameters of the surface test (clean mode; see the module docs). All but `window`,
+/// `sigma` and `min_extent` are fractions of depth, so one setting serves every scene unit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SurfaceParams {
+    /// Side of the square neighbourhood searched for reference hints, odd, 1 ..= 63.
+    pub window: usize,
+    /// Reference hints within this fraction of `d_p` are samples of `p`'s surface.
+    pub gate: f64,
+    /// Largest relative disagreement with the fitted surface on a smooth surface.
+    pub tolerance: f64,
+    /// How much the fit's relative RMS residual widens the tolerance.
+    pub spread_factor: f64,
+    /// Distance (pixels) at which a reference hint weighs half as much as one next to `p`.
+    pub sigma: f64,
+    /// Smallest weighted covariance eigenvalue (pixels^2) of the samples' offsets for a plane
+    /// fit; below it (or with fewer than 3 samples) the weighted mean is used.
+    pub min_extent: f64,
+}
+
+impl Default for SurfaceParams {
+    /// Measured on ICL-NUIM (exact depth) and HoloLens (sensor depth) with
+    /// `bench/hint_quality.py`: 15 px window, 10 % gate, 1.5 % tolerance widened by half the
+    /// residual spread, 3 px weighting, plane when the samples span half a pixel across.
+    fn default() -> Self {
+        Self {
+            window: 15,
+            gate: 0.10,
+            tolerance: 0.015,
+            spread_factor: 0.5,
+            sigma: 3.0,
+            min_extent: 0.25,
+        }
+    }
+}
 
 /// Parameters of the occlusion filter.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FilterParams {
-    /// Side of the square neighbourhood, odd and >= 1.
+    /// Side of the square neighbourhood of the angle test, odd, 1 ..= 63.
     pub window: usize,
     /// Absolute depth gap in depth units (reference mode: Zhao's epsilon).
     pub min_depth_gap: f64,
     /// Relative depth gap, a fraction of the farther depth (clean mode only).
     pub relative_depth_gap: f64,
-    /// Threshold of the rounding test (clean mode); `f64::INFINITY` disables it.
-    pub rounding_ratio: f64,
-    /// Whether the support test runs (clean mode).
-    pub support: bool,
-    /// Relative tolerance of the support test: `p` agrees with `q` when
-    /// `|d_p - d_q| <= max(min_depth_gap, support_relative_gap * max(d_p, d_q))`.
-    pub support_relative_gap: f64,
+    /// The surface test (clean mode); `None` runs the angle test alone.
+    pub surface: Option<SurfaceParams>,
+}
+
+fn parameter(arg: &'static str, expected: &'static str, got: impl ToString) -> HintError {
+    HintError::Parameter {
+        arg,
+        expected,
+        got: got.to_string(),
+    }
+}
+
+fn check_window(arg: &'static str, window: usize) -> Result<(), HintError> {
+    if window == 0 || window.is_multiple_of(2) || window > MAX_WINDOW {
+        return Err(parameter(arg, "an odd integer in [1, 63] (e.g. 7)", window));
+    }
+    Ok(())
+}
+
+fn check_fraction(arg: &'static str, v: f64) -> Result<(), HintError> {
+    if !(0.0..1.0).contains(&v) {
+        return Err(parameter(arg, "a fraction of depth in [0, 1)", v));
+    }
+    Ok(())
+}
+
+fn check_finite(arg: &'static str, v: f64, expected: &'static str) -> Result<(), HintError> {
+    if !(v >= 0.0 && v.is_finite()) {
+        return Err(parameter(arg, expected, v));
+    }
+    Ok(())
+}
+
+impl SurfaceParams {
+    pub fn validate(&self) -> Result<(), HintError> {
+        check_window("surface_window", self.window)?;
+        check_fraction("surface_gate", self.gate)?;
+        check_fraction("surface_tolerance", self.tolerance)?;
+        check_finite(
+            "surface_spread_factor",
+            self.spread_factor,
+            "a finite number >= 0",
+        )?;
+        if !(self.sigma > 0.0 && self.sigma.is_finite()) {
+            return Err(parameter(
+                "surface_sigma",
+                "a finite distance > 0 in pixels",
+                self.sigma,
+            ));
+        }
+        check_finite(
+            "surface_min_extent",
+            self.min_extent,
+            "a finite number >= 0 in pixels^2",
+        )
+    }
+
+    /// Weight of every offset of the window, row-major: `1 / (1 + (ox^2 + oy^2) / sigma^2)`.
+    fn weights(&self) -> Vec<f64> {
+        let r = (self.window / 2) as i64;
+        let s2 = self.sigma * self.sigma;
+        (-r..=r)
+            .flat_map(|oy| (-r..=r).map(move |ox| 1.0 / (1.0 + ((ox * ox + oy * oy) as f64) / s2)))
+            .collect()
+    }
 }
 
 impl FilterParams {
-    /// The defaults of clean mode: 7x7 window, 2 % relative gap, no absolute gap.
+    /// The defaults of clean mode: 7x7 angle test with a 2 % relative gap, no absolute gap,
+    /// and the default surface test.
     pub fn clean_default() -> Self {
         Self {
             window: 7,
             min_depth_gap: 0.0,
             relative_depth_gap: 0.02,
-            rounding_ratio: 1.0,
-            support: true,
-            support_relative_gap: 0.02,
+            surface: Some(SurfaceParams::default()),
         }
     }
 
@@ -66,56 +168,21 @@ impl FilterParams {
             window: 7,
             min_depth_gap: 3.0,
             relative_depth_gap: 0.0,
-            rounding_ratio: f64::INFINITY,
-            support: false,
-            support_relative_gap: 0.0,
+            surface: None,
         }
     }
 
     pub fn validate(&self) -> Result<(), HintError> {
-        if self.window == 0 || self.window.is_multiple_of(2) {
-            return Err(HintError::Parameter {
-                arg: "window",
-                expected: "an odd positive integer (e.g. 7)",
-                got: self.window.to_string(),
-            });
-        }
-        if !(self.min_depth_gap >= 0.0 && self.min_depth_gap.is_finite()) {
-            return Err(HintError::Parameter {
-                arg: "min_depth_gap",
-                expected: "a finite number >= 0 in depth units",
-                got: self.min_depth_gap.to_string(),
-            });
-        }
-        if !(0.0..1.0).contains(&self.relative_depth_gap) {
-            return Err(HintError::Parameter {
-                arg: "relative_depth_gap",
-                expected: "a fraction of depth in [0, 1)",
-                got: self.relative_depth_gap.to_string(),
-            });
-        }
-        if !(self.rounding_ratio > 0.0) {
-            return Err(HintError::Parameter {
-                arg: "rounding_ratio",
-                expected: "a number > 0 (inf disables the rounding test)",
-                got: self.rounding_ratio.to_string(),
-            });
-        }
-        if !(0.0..1.0).contains(&self.support_relative_gap) {
-            return Err(HintError::Parameter {
-                arg: "support_relative_gap",
-                expected: "a fraction of depth in [0, 1)",
-                got: self.support_relative_gap.to_string(),
-            });
-        }
-        Ok(())
-    }
-
-    /// Whether depths `a` and `b` differ by more than the gap.
-    #[inline]
-    fn gap(&self, a: f32, b: f32) -> f64 {
-        self.min_depth_gap
-            .max(self.relative_depth_gap * f64::from(a.max(b)))
+        check_window("window", self.window)?;
+        check_finite(
+            "min_depth_gap",
+            self.min_depth_gap,
+            "a finite number >= 0 in depth units",
+        )?;
+        check_fraction("relative_depth_gap", self.relative_depth_gap)?;
+        self.surface
+            .as_ref()
+            .map_or(Ok(()), SurfaceParams::validate)
     }
 }
 
@@ -150,117 +217,319 @@ fn order_disagrees(du: i64, dv: i64, a: [f64; 3], b: [f64; 3]) -> bool {
     (dv > 0 && cy < 0.0) || (dv < 0 && cy > 0.0)
 }
 
-/// Whether the projected hint at pixel `p` fails one of the three tests.
-fn is_outlier(
-    map: &HintMap<'_>,
-    p: usize,
-    k_inv: &[[f64; 3]; 3],
-    centres: &[[f64; 3]],
-    f: &FilterParams,
-) -> bool {
-    let (w, h) = (map.width, map.height);
-    let hit = map.hits[map.tags[p] as usize];
-    let dp = map.depth[p];
-    let (up, vp) = ((p % w) as i64, (p / w) as i64);
-    let (xp, yp) = map.position(p);
-    let (mx, my) = (-f64::from(hit.dx), -f64::from(hit.dy));
-    let shift = (mx * mx + my * my).sqrt();
-    let centre = centres[hit.view as usize];
-    let mut direction_p = None;
-    let r = (f.window / 2) as i64;
-    let (mut has_ref, mut ref_agrees, mut has_other, mut other_agrees) =
-        (false, false, false, false);
-    let (u0, u1) = (
-        (up - r).max(0) as usize,
-        ((up + r + 1).min(w as i64)) as usize,
-    );
-    for vq in (vp - r).max(0)..(vp + r + 1).min(h as i64) {
-        let row = vq as usize * w;
-        let mut mask = valid_mask(&map.depth[row + u0..row + u1]);
-        while mask != 0 {
-            let j = mask.trailing_zeros() as usize;
-            mask &= mask - 1;
-            let uq = (u0 + j) as i64;
-            let q = row + u0 + j;
-            let dq = map.depth[q];
-            if q == p {
-                continue;
-            }
-            let gap = f.gap(dp, dq);
-            let diff = f64::from(dp) - f64::from(dq);
-            let differs = diff.abs() > gap;
-            // Support bookkeeping, skipped once the answer is known: a reference hint that
-            // agrees settles it, and other views only count while no reference hint was seen.
-            if f.support && !ref_agrees {
-                let agrees = || {
-                    diff.abs()
-                        <= f.min_depth_gap
-                            .max(f.support_relative_gap * f64::from(dp.max(dq)))
-                };
-                let tag = map.tags[q];
-                if tag == REF {
-                    has_ref = true;
-                    ref_agrees = agrees();
-                } else if !has_ref
-                    && !other_agrees
-                    && tag != NONE
-                    && map.hits[tag as usize].view != hit.view
-                {
-                    has_other = true;
-                    other_agrees = agrees();
-                }
-            }
-            if !differs {
-                continue;
-            }
-            let (xq, yq) = map.position(q);
-            if diff > gap {
-                let a = *direction_p.get_or_insert_with(|| {
-                    let pp = back_project(k_inv, xp, yp, f64::from(dp));
-                    [pp[0] - centre[0], pp[1] - centre[1], pp[2] - centre[2]]
-                });
-                let qq = back_project(k_inv, xq, yq, f64::from(dq));
-                let b = [qq[0] - centre[0], qq[1] - centre[1], qq[2] - centre[2]];
-                if order_disagrees(up - uq, vp - vq, a, b) {
-                    return true;
-                }
-            }
-            if shift > 0.0 {
-                let ahead = ((xq - xp) * mx + (yq - yp) * my) / shift;
-                if ahead > 0.0 && shift > f.rounding_ratio * ahead {
-                    return true;
-                }
-            }
+/// Weighted sums of the surface samples `(offset x, offset y, inverse depth z)`, in the order
+/// `w, x, y, z, xx, xy, yy, xz, yz, zz` (e.g. `xz` is the sum of `w * x * z`).
+#[derive(Default)]
+struct Moments {
+    count: u32,
+    sums: [f64; 10],
+}
+
+impl Moments {
+    #[inline(always)]
+    fn add(&mut self, w: f64, ox: f64, oy: f64, z: f64) {
+        self.count += 1;
+        let (wx, wy, wz) = (w * ox, w * oy, w * z);
+        let terms = [
+            w,
+            wx,
+            wy,
+            wz,
+            wx * ox,
+            wx * oy,
+            wy * oy,
+            wx * z,
+            wy * z,
+            wz * z,
+        ];
+        for (s, t) in self.sums.iter_mut().zip(terms) {
+            *s += t;
         }
     }
-    if has_ref {
-        !ref_agrees
-    } else {
-        has_other && !other_agrees
+
+    /// Relative disagreement `|d_p * fit(p) - 1|` of depth `dp` at offset `(dx, dy)` from the
+    /// window centre, and the fit's relative spread (see the module docs). Needs `count > 0`.
+    fn deviation(&self, dp: f64, dx: f64, dy: f64, min_extent: f64) -> (f64, f64) {
+        let [w, x, y, z, xx, xy, yy, xz, yz, zz] = self.sums;
+        let (mx, my, mz) = (x / w, y / w, z / w);
+        let cxx = xx / w - mx * mx;
+        let cxy = xy / w - mx * my;
+        let cyy = yy / w - my * my;
+        let cxz = xz / w - mx * mz;
+        let cyz = yz / w - my * mz;
+        let czz = zz / w - mz * mz;
+        let half = (cxx - cyy) * 0.5;
+        let smallest = (cxx + cyy) * 0.5 - (half * half + cxy * cxy).sqrt();
+        let det = cxx * cyy - cxy * cxy;
+        let (bx, by) = if self.count >= 3 && smallest >= min_extent && det > 0.0 {
+            ((cyy * cxz - cxy * cyz) / det, (cxx * cyz - cxy * cxz) / det)
+        } else {
+            (0.0, 0.0)
+        };
+        let fit = mz + bx * (dx - mx) + by * (dy - my);
+        // `f64::max` ignores a NaN operand (numpy's `fmax`).
+        let residual = (czz - bx * cxz - by * cyz).max(0.0);
+        ((dp * fit - 1.0).abs(), residual.sqrt() / mz)
     }
 }
 
-/// Pixels of `map` that the clean filter removes (see the module docs), in row-major order.
-pub fn filter_clean(map: &HintMap<'_>, cams: &[Camera], f: &FilterParams, exec: Exec) -> Vec<u32> {
-    let k_inv = rows3(&cams[0].k_inv);
-    let centres: Vec<[f64; 3]> = cams
-        .iter()
-        .map(|c| Projector::new(&cams[0], c).centre)
-        .collect();
-    let row = |y: usize| -> Vec<u32> {
-        let start = y * map.width;
-        let mut removed = Vec::new();
-        for_each_valid(&map.depth[start..start + map.width], |x, _| {
-            let p = start + x;
-            if map.tags[p] != REF && is_outlier(map, p, &k_inv, &centres, f) {
-                removed.push(p as u32);
+/// The reference view's own hints: one dense map (values that are not hints are ignored) and
+/// its bitmap.
+pub(crate) struct Reference<'a> {
+    pub(crate) values: &'a [f32],
+    pub(crate) bits: &'a RowBits,
+}
+
+/// What the clean filter needs for one sample.
+struct Clean<'m, 'a> {
+    map: &'m HintMap<'a>,
+    reference: &'m [f32],
+    references: &'m RowBits,
+    /// The map's projected hints that hold their pixel, grouped by row: those of row `v` are
+    /// `winners[starts[v]..starts[v + 1]]`, in the order of the map's hits.
+    winners: Vec<Hit>,
+    starts: Vec<usize>,
+    k_inv: [[f64; 3]; 3],
+    /// Camera centres in reference coordinates, by view.
+    centres: Vec<[f64; 3]>,
+    params: FilterParams,
+    /// [`SurfaceParams::weights`] of the surface test, if it runs.
+    weights: Vec<f64>,
+}
+
+/// A [`Band`] kept on the rows `v - r ..= v + r` (clipped to the map) of the row `v` being
+/// swept; `lo .. hi` are the rows it holds.
+struct Sweep {
+    band: Band,
+    r: usize,
+    lo: usize,
+    hi: usize,
+}
+
+impl Sweep {
+    fn new(width: usize, r: usize, start: usize) -> Self {
+        let lo = start.saturating_sub(r);
+        Self {
+            band: Band::new(width),
+            r,
+            lo,
+            hi: lo,
+        }
+    }
+
+    /// Moves the band to row `v` of a map of `height` rows; `row(band, y, insert)` inserts or
+    /// removes the hints of row `y`.
+    fn advance(&mut self, v: usize, height: usize, mut row: impl FnMut(&mut Band, usize, bool)) {
+        let (lo, hi) = (v.saturating_sub(self.r), (v + self.r + 1).min(height));
+        while self.hi < hi {
+            row(&mut self.band, self.hi, true);
+            self.hi += 1;
+        }
+        while self.lo < lo {
+            row(&mut self.band, self.lo, false);
+            self.lo += 1;
+        }
+    }
+}
+
+/// Columns `(start, end)` of the `2 r + 1` wide window around column `u` of a map `width` wide.
+#[inline]
+fn columns(u: usize, r: usize, width: usize) -> (usize, usize) {
+    (u.saturating_sub(r), (u + r + 1).min(width))
+}
+
+impl Clean<'_, '_> {
+    /// Inserts (or removes) the reference hints of row `y` into `band`, and the projected
+    /// hints too when `all`.
+    fn band_row(&self, band: &mut Band, y: usize, insert: bool, all: bool) {
+        let w = self.map.width;
+        let mut put = |c: usize| {
+            if insert {
+                band.insert(y, c)
+            } else {
+                band.remove(y, c)
             }
-        });
+        };
+        self.references.for_each_in_row(y, &mut put);
+        if all {
+            for hit in &self.winners[self.starts[y]..self.starts[y + 1]] {
+                put(hit.target as usize - y * w);
+            }
+        }
+    }
+
+    /// The angle test on hint `hit` at (row `vp`, column `up`), with `near` holding all hints
+    /// of the window's rows (see the module docs).
+    fn occluded(&self, hit: &Hit, up: usize, vp: usize, near: &Sweep) -> bool {
+        let map = self.map;
+        let w = map.width;
+        let dp = f64::from(hit.z);
+        let gap = self
+            .params
+            .min_depth_gap
+            .max(self.params.relative_depth_gap * dp);
+        let centre = self.centres[hit.view as usize];
+        let mut direction_p = None;
+        near.band.any_in(near.lo, columns(up, near.r, w), |vq, uq| {
+            let q = vq * w + uq;
+            let dq = f64::from(map.depth[q]);
+            // Rarely true (a nearer neighbour), so well predicted; p itself never passes.
+            if !(dp - dq > gap) {
+                return false;
+            }
+            let a = *direction_p.get_or_insert_with(|| {
+                let pp = back_project(
+                    &self.k_inv,
+                    up as f64 + f64::from(hit.dx),
+                    vp as f64 + f64::from(hit.dy),
+                    dp,
+                );
+                [pp[0] - centre[0], pp[1] - centre[1], pp[2] - centre[2]]
+            });
+            let (xq, yq) = map.position(q);
+            let qq = back_project(&self.k_inv, xq, yq, dq);
+            let b = [qq[0] - centre[0], qq[1] - centre[1], qq[2] - centre[2]];
+            order_disagrees(up as i64 - uq as i64, vp as i64 - vq as i64, a, b)
+        })
+    }
+
+    /// The surface test on hint `hit` at (row `vp`, column `up`), with `refs` holding the
+    /// reference hints of the window's rows (see the module docs). Samples are summed column
+    /// by column, top to bottom, as in the numpy reference.
+    fn off_surface(
+        &self,
+        hit: &Hit,
+        up: usize,
+        vp: usize,
+        s: &SurfaceParams,
+        refs: &Sweep,
+    ) -> bool {
+        let w = self.map.width;
+        let (zp, dp) = (hit.z, f64::from(hit.z));
+        let r = refs.r;
+        // Bit k of a band word is row refs.lo + k, at offset k + top - r from p.
+        let top = refs.lo + r - vp;
+        let mut seen = false;
+        let mut m = Moments::default();
+        for (uq, mut word) in refs.band.words(refs.lo, columns(up, r, w)) {
+            seen = true;
+            let ox = (uq as i64 - up as i64) as f64;
+            // The weights are symmetric: column ox + r of the table is its row ox + r.
+            let weights = &self.weights[(uq + r - up) * s.window..];
+            while word != 0 {
+                let k = word.trailing_zeros() as usize;
+                word &= word - 1;
+                let zq = self.reference[(refs.lo + k) * w + uq];
+                if (dp - f64::from(zq)).abs() <= s.gate * f64::from(zp.max(zq)) {
+                    let oy = ((k + top) as i64 - r as i64) as f64;
+                    m.add(weights[k + top], ox, oy, 1.0 / f64::from(zq));
+                }
+            }
+        }
+        if !seen {
+            return false;
+        }
+        if m.count == 0 {
+            return true;
+        }
+        let (deviation, spread) =
+            m.deviation(dp, f64::from(hit.dx), f64::from(hit.dy), s.min_extent);
+        deviation > s.tolerance + s.spread_factor * spread
+    }
+
+    /// Pixels removed among the hints of rows `rows`, row by row.
+    fn sweep(&self, rows: std::ops::Range<usize>) -> Vec<u32> {
+        let (w, h) = (self.map.width, self.map.height);
+        let mut near = Sweep::new(w, self.params.window / 2, rows.start);
+        let surface = self.params.surface;
+        let mut refs = Sweep::new(w, surface.map_or(0, |s| s.window / 2), rows.start);
+        let mut removed = Vec::new();
+        for v in rows {
+            near.advance(v, h, |band, y, insert| self.band_row(band, y, insert, true));
+            if surface.is_some() {
+                refs.advance(v, h, |band, y, insert| {
+                    self.band_row(band, y, insert, false)
+                });
+            }
+            for hit in &self.winners[self.starts[v]..self.starts[v + 1]] {
+                let u = hit.target as usize - v * w;
+                if self.occluded(hit, u, v, &near)
+                    || surface.is_some_and(|s| self.off_surface(hit, u, v, &s, &refs))
+                {
+                    removed.push(hit.target);
+                }
+            }
+        }
         removed
+    }
+}
+
+/// The winners of `map` grouped by row (a stable counting sort): `(hits, starts)` with the
+/// hits of row `v` at `hits[starts[v]..starts[v + 1]]`.
+fn winners_by_row(map: &HintMap<'_>) -> (Vec<Hit>, Vec<usize>) {
+    let mut starts = vec![0usize; map.height + 1];
+    for hit in map.winners() {
+        starts[hit.target as usize / map.width + 1] += 1;
+    }
+    for v in 0..map.height {
+        starts[v + 1] += starts[v];
+    }
+    let mut next = starts.clone();
+    let mut hits = vec![
+        Hit {
+            target: 0,
+            z: 0.0,
+            dx: 0.0,
+            dy: 0.0,
+            view: 0,
+        };
+        starts[map.height]
+    ];
+    for hit in map.winners() {
+        let v = hit.target as usize / map.width;
+        hits[next[v]] = *hit;
+        next[v] += 1;
+    }
+    (hits, starts)
+}
+
+/// Rows per task of the parallel sweep: each task first fills its bands, so tasks should be
+/// much taller than the windows.
+const SWEEP_ROWS: usize = 64;
+
+/// Pixels of `map` that the clean filter removes (see the module docs), in row-major order.
+/// `reference` holds the reference view's own hints (`height * width` values).
+pub(crate) fn filter_clean(
+    map: &HintMap<'_>,
+    reference: Reference<'_>,
+    cams: &[Camera],
+    f: &FilterParams,
+    exec: Exec,
+) -> Vec<u32> {
+    let (winners, starts) = winners_by_row(map);
+    let clean = Clean {
+        map,
+        reference: reference.values,
+        references: reference.bits,
+        winners,
+        starts,
+        k_inv: rows3(&cams[0].k_inv),
+        centres: cams
+            .iter()
+            .map(|c| Projector::new(&cams[0], c).centre)
+            .collect(),
+        params: *f,
+        weights: f
+            .surface
+            .as_ref()
+            .map_or(Vec::new(), SurfaceParams::weights),
     };
     match exec {
-        Exec::Serial => (0..map.height).flat_map(row).collect(),
-        Exec::Parallel => (0..map.height).into_par_iter().flat_map_iter(row).collect(),
+        Exec::Serial => clean.sweep(0..map.height),
+        Exec::Parallel => (0..map.height.div_ceil(SWEEP_ROWS))
+            .into_par_iter()
+            .flat_map_iter(|k| clean.sweep(k * SWEEP_ROWS..((k + 1) * SWEEP_ROWS).min(map.height)))
+            .collect(),
     }
 }
 
@@ -272,7 +541,7 @@ const KITTI_VELO_TO_CAM: [[f32; 4]; 4] = [
     [0.0, 0.0, 0.0, 1.0],
 ];
 
-/// Camera-to-velodyne transform (inverse of [`KITTI_VELO_TO_CAM`]) in f64.
+/// Camera-to-velodyne transform (inverse of `KITTI_VELO_TO_CAM`) in f64.
 pub fn kitti_cam_to_velo() -> nalgebra::Matrix4<f64> {
     let m = nalgebra::Matrix4::from_fn(|i, j| f64::from(KITTI_VELO_TO_CAM[i][j]));
     // The matrix is invertible (determinant about -1); the fallback is never taken.
@@ -371,4 +640,51 @@ pub fn filter_reference(
         }
     }
     removed
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn moments(samples: &[(f64, f64, f64)], sigma: f64) -> Moments {
+        let mut m = Moments::default();
+        for &(ox, oy, z) in samples {
+            m.add(
+                1.0 / (1.0 + (ox * ox + oy * oy) / (sigma * sigma)),
+                ox,
+                oy,
+                z,
+            );
+        }
+        m
+    }
+
+    #[test]
+    fn a_plane_through_the_samples_predicts_the_centre_exactly() {
+        let plane = |x: f64, y: f64| 0.5 + 0.01 * x - 0.02 * y;
+        let samples: Vec<_> = [(-3.0, 1.0), (2.0, 2.0), (1.0, -4.0), (-1.0, -1.0)]
+            .iter()
+            .map(|&(x, y)| (x, y, plane(x, y)))
+            .collect();
+        let m = moments(&samples, 3.0);
+        let (deviation, spread) = m.deviation(1.0 / plane(0.3, -0.2), 0.3, -0.2, 0.25);
+        assert!(deviation < 1e-12 && spread < 1e-6, "{deviation} {spread}");
+        // 2 % farther than the plane at that point.
+        let (deviation, _) = m.deviation(1.02 / plane(0.3, -0.2), 0.3, -0.2, 0.25);
+        assert!((deviation - 0.02).abs() < 1e-9, "{deviation}");
+    }
+
+    #[test]
+    fn collinear_or_few_samples_give_their_weighted_mean() {
+        // On one row: no plane, the weighted mean of the inverse depths (weights 0.9, 0.9, 0.5).
+        let m = moments(&[(-1.0, 0.0, 0.4), (1.0, 0.0, 0.6), (3.0, 0.0, 0.8)], 3.0);
+        let mean = (0.9 * 0.4 + 0.9 * 0.6 + 0.5 * 0.8) / 2.3;
+        let (deviation, spread) = m.deviation(1.0 / mean, 0.0, 0.0, 0.25);
+        assert!(deviation < 1e-12, "{deviation}");
+        assert!(spread > 0.2, "{spread}");
+        // Two samples in general position: still the mean.
+        let m = moments(&[(-2.0, 1.0, 0.5), (2.0, -1.0, 0.5)], 3.0);
+        let (deviation, spread) = m.deviation(2.0, 5.0, 5.0, 0.25);
+        assert!(deviation < 1e-12 && spread < 1e-12);
+    }
 }

@@ -10,6 +10,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod aggregate;
+mod bits;
 pub mod camera;
 pub mod dims;
 pub mod error;
@@ -22,7 +23,7 @@ pub mod standalone;
 pub use aggregate::{aggregate_hints, AggregateParams, CameraSlices, Mode, Output};
 pub use dims::{Dims, Exec};
 pub use error::HintError;
-pub use filter::FilterParams;
+pub use filter::{FilterParams, SurfaceParams};
 pub use rng::derive_seed;
 pub use sample::{sample_hints, Pattern, SampleParams};
 pub use standalone::{filter_hints, MapInput};

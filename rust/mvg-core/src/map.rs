@@ -10,16 +10,19 @@ pub const REF: u32 = u32::MAX - 1;
 /// A hint projected from a source view into the reference view.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Hit {
+    /// Row-major index of the reference pixel it landed on.
+    pub target: u32,
     /// Depth in the reference camera.
     pub z: f32,
-    /// Index of the view that measured it (>= 1).
-    pub view: u16,
     /// Sub-pixel offset `projected - rounded` in x (columns) and y (rows), each in `[-0.5, 0.5]`.
     pub dx: f32,
     pub dy: f32,
+    /// Index of the view that measured it (>= 1).
+    pub view: u16,
 }
 
-/// One sample's aggregated map. `depth[p] > 0` exactly where `tags[p] != NONE`.
+/// One sample's aggregated map. `depth[p] > 0` exactly where `tags[p] != NONE`; `hits` may
+/// hold hits that lost their pixel to a nearer one (their tag points elsewhere).
 pub struct HintMap<'a> {
     pub height: usize,
     pub width: usize,
@@ -52,6 +55,15 @@ impl HintMap<'_> {
         }
     }
 
+    /// The projected hints that hold their pixel, in the order they were recorded.
+    pub fn winners(&self) -> impl Iterator<Item = &Hit> + '_ {
+        self.hits
+            .iter()
+            .enumerate()
+            .filter(|(i, h)| self.tags[h.target as usize] == *i as u32)
+            .map(|(_, h)| h)
+    }
+
     /// Removes the hints at the given pixels.
     pub fn remove(&mut self, pixels: &[u32]) {
         for &p in pixels {
@@ -62,8 +74,12 @@ impl HintMap<'_> {
 
     /// Writes the source map (`-1` none, `0` reference, `v` source view).
     pub fn write_sources(&self, out: &mut [i32]) {
-        for (p, o) in out.iter_mut().enumerate() {
-            *o = self.source(p);
+        for (o, &t) in out.iter_mut().zip(&self.tags) {
+            *o = match t {
+                NONE => -1,
+                REF => 0,
+                i => i32::from(self.hits[i as usize].view),
+            };
         }
     }
 }

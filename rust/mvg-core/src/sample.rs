@@ -64,11 +64,14 @@ pub(crate) fn for_each_valid(values: &[f32], mut f: impl FnMut(usize, f32)) {
     let mut chunks = values.chunks_exact(BLOCK);
     let mut base = 0;
     for chunk in &mut chunks {
-        let mut mask = valid_mask(chunk);
-        while mask != 0 {
-            let j = mask.trailing_zeros() as usize;
-            f(base + j, chunk[j]);
-            mask &= mask - 1;
+        // Most blocks of a sparse map are all +0.0: one OR over their bits skips them.
+        if chunk.iter().fold(0u32, |bits, d| bits | d.to_bits()) != 0 {
+            let mut mask = valid_mask(chunk);
+            while mask != 0 {
+                let j = mask.trailing_zeros() as usize;
+                f(base + j, chunk[j]);
+                mask &= mask - 1;
+            }
         }
         base += BLOCK;
     }

@@ -2,14 +2,16 @@
 //! did not come from [`crate::aggregate_hints`] (or were edited since).
 //!
 //! Clean mode needs the source map (which view measured each hint) and the cameras; the
-//! sub-pixel positions lost by rounding are unknown here, so hints are taken at pixel centres
-//! and the rounding test cannot fire. Reference mode needs only the reference intrinsics.
+//! sub-pixel positions lost by rounding are unknown here, so hints are taken at pixel centres,
+//! and the surface test reads the reference's hints from the pixels whose source is 0.
+//! Reference mode needs only the reference intrinsics.
 
 use crate::aggregate::{CameraSlices, Mode, Output};
+use crate::bits::RowBits;
 use crate::camera::{cameras_from_slices, intrinsics_from_slice, Camera};
 use crate::dims::{for_each_pair, Dims, Exec};
 use crate::error::{check_len, HintError};
-use crate::filter::{filter_clean, filter_reference, FilterParams};
+use crate::filter::{filter_clean, filter_reference, FilterParams, Reference};
 use crate::map::{HintMap, Hit, NONE, REF};
 use crate::sample::is_valid;
 
@@ -41,10 +43,11 @@ fn map_from_sources<'a>(
             0 => REF,
             s if s >= 1 && (s as usize) < views => {
                 hits.push(Hit {
+                    target: p as u32,
                     z: d,
-                    view: s as u16,
                     dx: 0.0,
                     dy: 0.0,
+                    view: s as u16,
                 });
                 (hits.len() - 1) as u32
             }
@@ -193,7 +196,20 @@ pub fn filter_hints(
                 }
             };
             let removed = match mode {
-                Mode::Clean => filter_clean(&map, sample_cams, params, exec),
+                Mode::Clean => {
+                    let reference: Vec<f32> = map
+                        .tags
+                        .iter()
+                        .zip(map.depth.iter())
+                        .map(|(&t, &d)| if t == REF { d } else { 0.0 })
+                        .collect();
+                    let bits = RowBits::of_hints(&reference, dims.width);
+                    let reference = Reference {
+                        values: &reference,
+                        bits: &bits,
+                    };
+                    filter_clean(&map, reference, sample_cams, params, exec)
+                }
                 Mode::Reference => filter_reference(map.depth, &sample_cams[0], dims.width, params),
             };
             map.remove(&removed);

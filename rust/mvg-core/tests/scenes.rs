@@ -3,8 +3,8 @@
 use mvg_core::camera::{cameras_from_slices, Projector};
 use mvg_core::rng::{normal, uniform};
 use mvg_core::{
-    aggregate_hints, sample_hints, AggregateParams, CameraSlices, Dims, Exec, FilterParams,
-    HintError, Mode, Output, Pattern, SampleParams,
+    aggregate_hints, filter_hints, sample_hints, AggregateParams, CameraSlices, Dims, Exec,
+    FilterParams, HintError, MapInput, Mode, Output, Pattern, SampleParams, SurfaceParams,
 };
 
 const W: usize = 64;
@@ -237,7 +237,8 @@ fn occluded_background_is_removed_and_the_visible_edge_kept() {
     );
     assert!((at(&depth, 16, 38) - 1.0).abs() < 1e-5, "foreground kept");
     assert_eq!((at(&depth, 16, 32), at(&depth, 16, 29)), (1.0, 3.0));
-    // A gap larger than the depth step disables the tests.
+    // A gap larger than the depth step disables the angle test, and every hint lies on a
+    // surface the reference sees.
     let wide = FilterParams {
         min_depth_gap: 2.5,
         ..FilterParams::clean_default()
@@ -270,38 +271,178 @@ fn reference_filter_is_the_cross_rule() {
     assert_eq!(count(&depth), 5);
 }
 
-/// A foreground source hint (source 0.5 to the left: reference column = source column -
-/// 50 / depth) beside a background reference hint at (10, 22), depth 5.
-fn rounding_scene(disparity: f64) -> Scene {
-    Scene::new(
-        &[EYE, translated([-0.5, 0.0, 0.0])],
-        &[(0, 10, 22, 5.0), (1, 10, 41, (50.0 / disparity) as f32)],
-    )
+/// The angle test alone.
+fn angle_only() -> FilterParams {
+    FilterParams {
+        surface: None,
+        ..FilterParams::clean_default()
+    }
+}
+
+/// Reference hints `(row, column, depth)` plus source-view hints, with the source camera at
+/// the reference's centre (hints land on their own pixel at their own depth).
+fn same_camera_scene(reference: &[(usize, usize, f32)], source: &[(usize, usize, f32)]) -> Scene {
+    let hints: Vec<(usize, usize, usize, f32)> = reference
+        .iter()
+        .map(|&(r, c, d)| (0, r, c, d))
+        .chain(source.iter().map(|&(r, c, d)| (1, r, c, d)))
+        .collect();
+    Scene::new(&[EYE, EYE], &hints)
+}
+
+/// Depth on the plane `1 / d = 0.5 + 0.004 (column - 23) + 0.002 (row - 10)`.
+fn slanted(r: usize, c: usize) -> f32 {
+    (1.0 / (0.5 + 0.004 * (c as f64 - 23.0) + 0.002 * (r as f64 - 10.0))) as f32
 }
 
 #[test]
-fn rounding_over_a_depth_edge_is_removed() {
-    let only_rounding = |ratio: f64| FilterParams {
-        rounding_ratio: ratio,
-        support: false,
-        ..FilterParams::clean_default()
+fn surface_test_removes_hints_off_the_reference_surface() {
+    let plane = [(6, 23, 2.0), (14, 23, 2.0), (10, 19, 2.0), (10, 27, 2.0)];
+    let scene = same_camera_scene(
+        &plane,
+        &[
+            (10, 23, 2.06), // 3 % behind the surface the reference sees
+            (11, 24, 2.02), // 1 %: kept
+            (12, 22, 1.96), // 2 % in front
+            (28, 55, 9.0),  // no reference hint within 7 px: untested, kept
+        ],
+    );
+    let (angle, _) = scene.run(Mode::Clean, Some(angle_only()));
+    assert_eq!(count(&angle), 8, "the angle test sees no occlusion here");
+    let (depth, source) = scene.run(Mode::Clean, Some(FilterParams::clean_default()));
+    assert_eq!(at(&depth, 10, 23), 0.0);
+    assert_eq!(source[10 * W + 23], -1);
+    assert_eq!(at(&depth, 12, 22), 0.0);
+    assert_eq!(at(&depth, 11, 24), 2.02);
+    assert_eq!(at(&depth, 28, 55), 9.0);
+    assert_eq!(count(&depth), 6, "reference hints stay");
+}
+
+#[test]
+fn surface_test_fits_a_plane_and_falls_back_to_the_mean_on_a_line() {
+    // Reference hints left of the projected hints on a slanted plane: the fit extrapolates to
+    // column 25, where the samples' mean (near column 19) is 5 % off.
+    let plane: Vec<(usize, usize, f32)> = [(6, 19), (14, 19), (10, 16), (10, 21)]
+        .iter()
+        .map(|&(r, c)| (r, c, slanted(r, c)))
+        .collect();
+    let on = slanted(10, 25);
+    let scene = same_camera_scene(&plane, &[(10, 25, on), (8, 24, slanted(8, 24) * 1.03)]);
+    let (depth, _) = scene.run(Mode::Clean, Some(FilterParams::clean_default()));
+    assert_eq!(at(&depth, 10, 25), on, "on the plane: kept");
+    assert_eq!(at(&depth, 8, 24), 0.0, "3 % off the plane: removed");
+    // Samples on one row span no area: their weighted mean is the surface, and the same hint
+    // is now 5 % off it.
+    let line: Vec<(usize, usize, f32)> = [16, 18, 20, 21]
+        .iter()
+        .map(|&c| (10, c, slanted(10, c)))
+        .collect();
+    let scene = same_camera_scene(&line, &[(10, 25, on)]);
+    let (depth, _) = scene.run(Mode::Clean, Some(FilterParams::clean_default()));
+    assert_eq!(at(&depth, 10, 25), 0.0);
+    let lenient = SurfaceParams {
+        tolerance: 0.08,
+        ..SurfaceParams::default()
     };
-    // True column 41 - 20.45 = 20.55 rounds to 21: moved 0.45 towards the background hint,
-    // which lies 1.45 ahead along the shift.
-    let scene = rounding_scene(20.45);
+    let (depth, _) = scene.run(
+        Mode::Clean,
+        Some(FilterParams {
+            surface: Some(lenient),
+            ..FilterParams::clean_default()
+        }),
+    );
+    assert_eq!(
+        at(&depth, 10, 25),
+        on,
+        "within an 8 % tolerance of the mean"
+    );
+}
+
+#[test]
+fn a_rough_surface_widens_the_tolerance() {
+    // Samples alternating 2 % either side of 2.04 (relative spread about 2 %): a hint 2 % off
+    // their mean passes 1.5 % + 0.5 * spread, not 1.5 % alone.
+    let rough = [(8, 21, 2.0), (8, 25, 2.08), (12, 21, 2.08), (12, 25, 2.0)];
+    let mean_depth = 2.0 / (1.0 + 2.0 / 2.08) * 2.0; // 1 / mean of the inverse depths
+    let hint = (mean_depth * 1.02) as f32;
+    let scene = same_camera_scene(&rough, &[(10, 23, hint)]);
+    let (depth, _) = scene.run(Mode::Clean, Some(FilterParams::clean_default()));
+    assert_eq!(at(&depth, 10, 23), hint);
+    let strict = SurfaceParams {
+        spread_factor: 0.0,
+        ..SurfaceParams::default()
+    };
+    let (depth, _) = scene.run(
+        Mode::Clean,
+        Some(FilterParams {
+            surface: Some(strict),
+            ..FilterParams::clean_default()
+        }),
+    );
+    assert_eq!(at(&depth, 10, 23), 0.0);
+}
+
+#[test]
+fn the_surface_is_evaluated_where_the_hint_projects_not_at_the_pixel_centre() {
+    // Source 0.5 to the left: reference column = source column - 50 / depth. A source hint at
+    // column 41 with disparity 20.4 lands at 20.6 and is stored on pixel 21. The reference
+    // hints lie on a plane through it, 4.5 % per column, so 1.8 % nearer at column 21.
+    let d = (50.0 / 20.4) as f32;
+    let slope = 0.045 / f64::from(d);
+    let inverse = |c: f64| 1.0 / f64::from(d) + slope * (c - 20.6);
+    let reference: Vec<(usize, usize, usize, f32)> = [(8, 19), (12, 20), (8, 22), (12, 23)]
+        .iter()
+        .map(|&(r, c)| (0, r, c, (1.0 / inverse(c as f64)) as f32))
+        .collect();
+    let mut hints = reference.clone();
+    hints.push((1, 10, 41, d));
+    let scene = Scene::new(&[EYE, translated([-0.5, 0.0, 0.0])], &hints);
     let (raw, _) = scene.run(Mode::Clean, None);
-    assert!(at(&raw, 10, 21) > 0.0);
-    let (depth, _) = scene.run(Mode::Clean, Some(only_rounding(0.25)));
-    assert_eq!(at(&depth, 10, 21), 0.0, "0.45 > 0.25 * 1.45: removed");
-    let (depth, _) = scene.run(Mode::Clean, Some(only_rounding(1.0)));
+    assert!((at(&raw, 10, 21) - d).abs() < 1e-5, "stored on pixel 21");
+    assert!(
+        (f64::from(at(&raw, 10, 21)) * inverse(21.0) - 1.0).abs() > 0.017,
+        "the plane at the pixel centre is 1.8 % off"
+    );
+    let (depth, _) = scene.run(Mode::Clean, Some(angle_only()));
+    assert_eq!(count(&depth), 5, "no occlusion");
+    let (depth, _) = scene.run(Mode::Clean, Some(FilterParams::clean_default()));
     assert!(
         at(&depth, 10, 21) > 0.0,
-        "not moved past the neighbour: kept"
+        "on the plane at column 20.6: kept"
     );
-    // True column 20.4 rounds to 20: moved away from the background, kept at any ratio.
-    let scene = rounding_scene(20.6);
-    let (depth, _) = scene.run(Mode::Clean, Some(only_rounding(0.01)));
-    assert!(at(&depth, 10, 20) > 0.0);
+    // The same map through filter_hints, which knows no sub-pixel positions, removes it.
+    let mut source = vec![-1i32; H * W];
+    for &(_, r, c, _) in &reference {
+        source[r * W + c] = 0;
+    }
+    source[10 * W + 21] = 1;
+    let mut out = vec![0.0; H * W];
+    filter_hints(
+        MapInput {
+            depth: &raw,
+            source: Some(&source),
+        },
+        Dims {
+            batch: 1,
+            views: 2,
+            height: H,
+            width: W,
+        },
+        CameraSlices {
+            intrinsics: &scene.intrinsics,
+            cam_from_world: &scene.poses,
+        },
+        Mode::Clean,
+        &FilterParams::clean_default(),
+        Exec::Serial,
+        Output {
+            depth: &mut out,
+            source: None,
+        },
+    )
+    .unwrap();
+    assert_eq!(out[10 * W + 21], 0.0);
+    assert_eq!(count(&out), 4);
 }
 
 #[test]
@@ -486,6 +627,58 @@ fn bad_input_is_an_error_not_a_panic() {
     )
     .unwrap_err();
     assert!(e.to_string().starts_with("window:"), "{e}");
+    let bad_surfaces = [
+        (
+            SurfaceParams {
+                window: 65,
+                ..SurfaceParams::default()
+            },
+            "surface_window",
+        ),
+        (
+            SurfaceParams {
+                gate: 1.0,
+                ..SurfaceParams::default()
+            },
+            "surface_gate",
+        ),
+        (
+            SurfaceParams {
+                tolerance: f64::NAN,
+                ..SurfaceParams::default()
+            },
+            "surface_tolerance",
+        ),
+        (
+            SurfaceParams {
+                spread_factor: -1.0,
+                ..SurfaceParams::default()
+            },
+            "surface_spread_factor",
+        ),
+        (
+            SurfaceParams {
+                sigma: 0.0,
+                ..SurfaceParams::default()
+            },
+            "surface_sigma",
+        ),
+        (
+            SurfaceParams {
+                min_extent: f64::INFINITY,
+                ..SurfaceParams::default()
+            },
+            "surface_min_extent",
+        ),
+    ];
+    for (surface, arg) in bad_surfaces {
+        let f = FilterParams {
+            surface: Some(surface),
+            ..FilterParams::clean_default()
+        };
+        let e = run(dims, &scene.intrinsics, &scene.poses, Some(f), &mut depth).unwrap_err();
+        assert!(e.to_string().starts_with(arg), "{e}");
+    }
     let e = run(
         dims,
         &scene.intrinsics,

@@ -10,7 +10,7 @@ use std::sync::{Arc, Mutex};
 use mvg_core::{
     aggregate_hints as core_aggregate, filter_hints as core_filter, sample_hints as core_sample,
     AggregateParams, CameraSlices, Dims, Exec, FilterParams, HintError, MapInput, Mode, Output,
-    Pattern, SampleParams,
+    Pattern, SampleParams, SurfaceParams,
 };
 use numpy::ndarray::{ArrayD, IxDyn};
 use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
@@ -197,9 +197,20 @@ struct FilterArgs {
     window: usize,
     min_depth_gap: f64,
     relative_depth_gap: f64,
-    rounding_ratio: f64,
-    support: bool,
-    support_relative_gap: f64,
+    /// `None`: the angle test alone.
+    surface: Option<SurfaceArgs>,
+}
+
+/// Settings of the surface test, as `mvg.hints.SURFACE_TEST`.
+#[derive(FromPyObject)]
+#[pyo3(from_item_all)]
+struct SurfaceArgs {
+    window: usize,
+    gate: f64,
+    tolerance: f64,
+    spread_factor: f64,
+    sigma: f64,
+    min_extent: f64,
 }
 
 impl From<FilterArgs> for FilterParams {
@@ -208,9 +219,14 @@ impl From<FilterArgs> for FilterParams {
             window: a.window,
             min_depth_gap: a.min_depth_gap,
             relative_depth_gap: a.relative_depth_gap,
-            rounding_ratio: a.rounding_ratio,
-            support: a.support,
-            support_relative_gap: a.support_relative_gap,
+            surface: a.surface.map(|s| SurfaceParams {
+                window: s.window,
+                gate: s.gate,
+                tolerance: s.tolerance,
+                spread_factor: s.spread_factor,
+                sigma: s.sigma,
+                min_extent: s.min_extent,
+            }),
         }
     }
 }
