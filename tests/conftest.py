@@ -36,3 +36,18 @@ def shared_scene(name: str) -> Path:
 def shared_data():
     """Fixture form of :func:`shared_scene`: ``shared_data("dvmvs-hololens")``."""
     return shared_scene
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One intra-op torch thread for a module of tiny networks.
+
+    On a shared 2-core machine, oversubscribed intra-op threads make tiny nets 5-10x slower.
+    Use with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``.
+    """
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
