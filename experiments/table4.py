@@ -46,7 +46,7 @@ def rows(model: str, guidances: list[str], iters: int, finetune_iters: int, fine
     for guidance in guidances:
         base = Row(
             f"t4-{model}-{guidance}",
-            ("--model", model, "--guidance", guidance, "--data", data, "--views", "5", "--density", "0.03",
+            ("--model", model, "--guidance", guidance, "--data", data, "--split", "train", "--views", "5", "--density", "0.03",
              "--lr", "1e-3", "--workers", "1", "--checkpoint-every", "100", "--log-every", "25"),
             iters,
         )  # fmt: skip
