@@ -173,5 +173,62 @@ def write_results_section(title: str, body: str) -> None:
     atomic_write_text(path, text)
 
 
+# -- the protocol every table shares ------------------------------------------------------------
+
+#: Metrics printed by the tables (see mvg.evaluate).
+METRICS = ("err_rel_0.01", "err_rel_0.02", "err_rel_0.05", "mae", "err_rel_0.02_nonhint", "mae_nonhint")
+
+
+def synth_data() -> str:
+    """The synthetic training/test scenes (``mvg synth``, 64 scenes of 8 views at 128x160, seed 2026),
+    generated once into ``$MVG_RUNS/data/synth128``; 52 train / 6 val / 6 test scenes."""
+    root = RUNS / "data" / "synth128"
+    if not (root / "train.txt").is_file():
+        subprocess.run(
+            [sys.executable, "-m", "mvg", "synth", "--out", str(root), "--scenes", "64", "--views", "8",
+             "--height", "128", "--width", "160", "--seed", "2026"],
+            check=True, cwd=REPO,
+        )  # fmt: skip
+    return str(root)
+
+
+def synth_row(name: str, model: str, guidance: str, iters: int, *extra: str, density: float = 0.03) -> Row:
+    """A row trained on the synthetic train split: 5 views, Adam at a constant 1e-3, batch 1."""
+    return Row(
+        name,
+        ("--model", model, "--guidance", guidance, "--data", synth_data(), "--split", "train", "--views", "5",
+         "--density", f"{density:g}", "--lr", "1e-3", "--workers", "1", "--checkpoint-every", "100",
+         "--log-every", "25", *extra),
+        iters,
+    )  # fmt: skip
+
+
+def synth_test(*extra: str, name: str = "synth-test") -> Test:
+    """The 48 test images of the synthetic scenes (fixed hints, seed 0; hints as trained unless ``extra``)."""
+    return Test(name, ("--data", synth_data(), "--split", "test", "--views", "5", "--seed", "0", *extra))
+
+
+def hololens_test(test_root: str | Path, *extra: str, name: str = "hololens-test") -> Test:
+    """The last 40 % of the HoloLens sequence at 128x192, 3 sources, hints sampled from the sensor depth."""
+    return Test(
+        name,
+        ("--data", str(test_root), "--layout", "rgbd", "--poses", "world_from_cam", "--depth-scale", "1000",
+         "--views", "4", "--density", "0.03", "--seed", "0", "--data-option", "keyframes=keyframes.txt",
+         "--data-option", "height=128", "--data-option", "width=192", *extra),
+    )  # fmt: skip
+
+
+def result_rows(names: Sequence[str], tests: Sequence[str], metrics: Sequence[str] = METRICS) -> list[list[object]]:
+    """Table rows ``[row, test, images, *metrics]`` of the cached results that exist."""
+    table: list[list[object]] = []
+    for name in names:
+        for test in tests:
+            path = RESULTS / f"{name}__{test}.json"
+            if path.is_file():
+                values = json.loads(path.read_text())
+                table.append([name, test, values["images"], *(values[m] for m in metrics)])
+    return table
+
+
 def configure_logging() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")

@@ -21,35 +21,16 @@ Rows are resumable (see experiments/runner.py). The CAS-MVSNet rows feed the shi
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 
-from runner import REPO, RUNS, Row, Test, configure_logging, evaluate, export_weights, hololens_parts, markdown_table
-from runner import train, write_results_section
-
-METRICS = ("err_rel_0.01", "err_rel_0.02", "err_rel_0.05", "mae", "err_rel_0.02_nonhint", "mae_nonhint")
+from runner import METRICS, REPO, Row, configure_logging, evaluate, export_weights, hololens_parts, hololens_test
+from runner import markdown_table, synth_row, synth_test, train, write_results_section
 
 
-def synth_data() -> str:
-    root = RUNS / "data" / "synth128"
-    if not (root / "train.txt").is_file():
-        subprocess.run(
-            [sys.executable, "-m", "mvg", "synth", "--out", str(root), "--scenes", "64", "--views", "8",
-             "--height", "128", "--width", "160", "--seed", "2026"],
-            check=True, cwd=REPO,
-        )  # fmt: skip
-    return str(root)
-
-
-def rows(model: str, guidances: list[str], iters: int, finetune_iters: int, finetune_root: str, data: str) -> list[Row]:
+def rows(model: str, guidances: list[str], iters: int, finetune_iters: int, finetune_root: str) -> list[Row]:
     out = []
     for guidance in guidances:
-        base = Row(
-            f"t4-{model}-{guidance}",
-            ("--model", model, "--guidance", guidance, "--data", data, "--split", "train", "--views", "5", "--density", "0.03",
-             "--lr", "1e-3", "--workers", "1", "--checkpoint-every", "100", "--log-every", "25"),
-            iters,
-        )  # fmt: skip
+        base = synth_row(f"t4-{model}-{guidance}", model, guidance, iters)
         tune = Row(
             f"t5b-{model}-{guidance}",
             ("--model", model, "--guidance", guidance, "--data", finetune_root, "--layout", "rgbd",
@@ -62,15 +43,6 @@ def rows(model: str, guidances: list[str], iters: int, finetune_iters: int, fine
         )  # fmt: skip
         out += [base, tune]
     return out
-
-
-def hololens_test(test_root: str) -> Test:
-    return Test(
-        "hololens-test",
-        ("--data", test_root, "--layout", "rgbd", "--poses", "world_from_cam", "--depth-scale", "1000",
-         "--views", "4", "--density", "0.03", "--seed", "0", "--data-option", "keyframes=keyframes.txt",
-         "--data-option", "height=128", "--data-option", "width=192"),
-    )  # fmt: skip
 
 
 def report() -> int:
@@ -105,16 +77,14 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging()
     if args.report_only:
         return report()
-    data = synth_data()
     finetune_root, test_root = (str(p) for p in hololens_parts(0.6))
     test = hololens_test(test_root)
-    synth_test = Test("synth-test", ("--data", data, "--split", "test", "--views", "5", "--seed", "0"))
     for model in args.models:
-        for row in rows(model, args.guidance, args.iters, args.finetune_iters, finetune_root, data):
+        for row in rows(model, args.guidance, args.iters, args.finetune_iters, finetune_root):
             train(row)
             if args.train_only:
                 continue
-            tests = [test] if row.name.startswith("t5b") else [synth_test, test]
+            tests = [test] if row.name.startswith("t5b") else [synth_test(), test]
             for t in tests:
                 evaluate(row, t)
         if model == "cas_mvsnet" and not args.train_only:

@@ -10,6 +10,7 @@ from torch.utils.data import DataLoader, Subset
 
 from mvg import hints as hint_core
 from mvg.data import MVSDataset, RGBDSequenceDataset, io, synth
+from mvg.data.sample import HINT_AUGMENT_STREAM, HintAugment
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +25,9 @@ def _all_hints(dataset, workers: int) -> torch.Tensor:
     return torch.cat([batch["hints"] for batch in loader])
 
 
-def _expected(root, ds, index, guidance, epoch=0):
+def _expected(root, ds, index, guidance, epoch=0, *, compat=None, density=None, noise=0.0, outliers=0.0):
     """The sample's hints computed here with mvg.hints on the scene files (no resize at 48x64)."""
+    density = ds.hint_options.density if density is None else density
     ref = ds.samples[index]
     scene_dir = root / ds.scenes[ref.scene].name
     ids = [ref.ref, *ref.sources[: ds.num_views - 1]]
@@ -33,13 +35,14 @@ def _expected(root, ds, index, guidance, epoch=0):
     cams = [io.read_cam_file(scene_dir / "cams" / f"{v:08d}_cam.txt") for v in ids]
     seed = hint_core.derive_seed(ds.seed, epoch, index)
     if guidance == "g":
-        return hint_core.sample_hints(depths[:1], ds.hint_options.density, seed=seed)[0]
-    sampled = hint_core.sample_hints(depths, ds.hint_options.density, seed=seed)
+        return hint_core.sample_hints(depths[:1], density, seed=seed, noise=noise, outliers=outliers)[0]
+    sampled = hint_core.sample_hints(depths, density, seed=seed, noise=noise, outliers=outliers)
     return hint_core.aggregate_hints(
         sampled,
         np.stack([c.intrinsics for c in cams]),
         np.stack([c.cam_from_world for c in cams]),
         filter="occlusion" if guidance == "fmvg" else None,
+        compat=compat,
     )
 
 
@@ -55,6 +58,69 @@ def test_hints_are_those_of_the_core(root, guidance):
     if guidance == "g":  # the reference's own GT depth, ~density of its valid pixels
         assert torch.equal(sample["hints"][0][on], sample["depth"][on])
         assert 0.07 < on.sum().item() / sample["mask"].sum().item() < 0.13
+
+
+@pytest.mark.parametrize("guidance", ["mvg", "fmvg"])
+def test_compat_reference_hints_are_those_of_the_core(root, guidance):
+    ds = MVSDataset(root, guidance=guidance, density=0.1, num_views=3, stride=16, seed=5, hint_compat="reference")
+    ours = MVSDataset(root, guidance=guidance, density=0.1, num_views=3, stride=16, seed=5)
+    differs = 0
+    for index in (0, 7):
+        hints = ds[index]["hints"][0].numpy()
+        np.testing.assert_array_equal(hints, _expected(root, ds, index, guidance, compat="reference"))
+        differs += int(np.count_nonzero(hints != ours[index]["hints"][0].numpy()))
+    assert differs > 0  # the authors' rules (last writer, sources overwrite) give other maps
+
+
+def test_hint_augment_draws_per_sample(root):
+    augment = {"density": (0.02, 0.2), "empty": 0.3, "noise": (0.0, 0.02), "outliers": (0.0, 0.05)}
+    ds = MVSDataset(root, guidance="fmvg", num_views=3, stride=16, seed=5, hint_augment=augment)
+    spec = HintAugment(**augment)
+    counts = []
+    for epoch in (0, 1):
+        ds.set_epoch(epoch)
+        for index in range(len(ds)):
+            rng = np.random.default_rng(hint_core.derive_seed(5, epoch, index, HINT_AUGMENT_STREAM))
+            density, noise, outliers = spec.draw(rng)
+            hints = ds[index]["hints"][0].numpy()
+            expected = _expected(root, ds, index, "fmvg", epoch, density=density, noise=noise, outliers=outliers)
+            np.testing.assert_array_equal(hints, expected)
+            counts.append(np.count_nonzero(hints))
+    assert counts.count(0) >= 2  # some samples have no hints at all
+    assert max(counts) > 3 * min(c for c in counts if c > 0)  # and the density varies
+    ds.set_epoch(0)
+    again = MVSDataset(root, guidance="fmvg", num_views=3, stride=16, seed=5, hint_augment=HintAugment(**augment))
+    torch.testing.assert_close(_all_hints(again, 2), _all_hints(ds, 0), rtol=0, atol=0)
+
+
+def test_hint_augment_draw_ranges():
+    spec = HintAugment(density=(0.01, 0.1), empty=0.25, noise=(0.01, 0.03), outliers=(0.0, 0.05))
+    rng = np.random.default_rng(0)
+    draws = np.array([spec.draw(rng) for _ in range(4000)])
+    kept = draws[draws[:, 0] > 0]
+    assert abs(1 - len(kept) / len(draws) - 0.25) < 0.03
+    assert kept[:, 0].min() >= 0.01 and kept[:, 0].max() <= 0.1
+    assert abs(np.median(np.log(kept[:, 0])) - np.log(np.sqrt(0.01 * 0.1))) < 0.1  # log-uniform
+    assert draws[:, 1].min() >= 0.01 and draws[:, 1].max() <= 0.03
+    assert draws[:, 2].min() >= 0 and draws[:, 2].max() <= 0.05
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"hint_augment": {"density": (0.0, 0.1)}}, "hint_augment.density"),
+        ({"hint_augment": {"density": (0.2, 0.1)}}, "hint_augment.density"),
+        ({"hint_augment": {"density": 0.1}}, "hint_augment.density"),
+        ({"hint_augment": {"empty": 1.5}}, "hint_augment.empty"),
+        ({"hint_augment": {"noise": (-1, 0)}}, "hint_augment.noise"),
+        ({"hint_augment": {"dropout": 0.1}}, "unknown keys"),
+        ({"hint_augment": 0.1}, "hint_augment: expected a mapping"),
+        ({"hint_compat": "authors"}, "hint_compat"),
+    ],
+)
+def test_bad_hint_options(root, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        MVSDataset(root, guidance="fmvg", num_views=3, stride=16, **kwargs)
 
 
 def test_fmvg_in_two_workers_is_deterministic(root):

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,7 +25,7 @@ import numpy as np
 from torch.utils.data import Dataset
 
 from mvg.data import io
-from mvg.data.sample import JITTER_STREAM, SOURCE_SAMPLING_STREAM, HintOptions, RawView, build_sample
+from mvg.data.sample import HINT_AUGMENT_STREAM, JITTER_STREAM, SOURCE_SAMPLING_STREAM, HintAugment, HintOptions, RawView, build_sample
 from mvg.data.scenes import DTUTrainScan, MVSNetScene, discover, load_dtu_train
 from mvg.errors import DataError
 
@@ -76,8 +76,13 @@ class _ViewDataset(Dataset):
         fixed_hints: bool,
         source_sampling: str,
         color_jitter: float,
+        hint_compat: str | None,
+        hint_augment: HintAugment | Mapping[str, Any] | None,
     ) -> None:
-        self.hint_options = HintOptions(guidance, float(density), hint_pattern, float(hint_noise), float(hint_outliers), hint_source, int(min_track), max_reproj_error)
+        self.hint_options = HintOptions(
+            guidance, float(density), hint_pattern, float(hint_noise), float(hint_outliers), hint_source, int(min_track),
+            max_reproj_error, hint_compat, HintAugment.from_value(hint_augment),
+        )  # fmt: skip
         self.num_views = _check_int("num_views", num_views, 1)
         self.stride = _check_int("stride", stride, 8)
         if self.stride % 8:
@@ -136,6 +141,9 @@ class _ViewDataset(Dataset):
 
     def _finish(self, index: int, views: list[RawView], scene: str, depth_range: tuple[float, float]) -> dict[str, Any]:
         jitter_rng = np.random.default_rng(self._seed(index, JITTER_STREAM)) if self.color_jitter > 0 else None
+        hint_rng = None
+        if self.hint_options.augment is not None:
+            hint_rng = np.random.default_rng(self._seed(index, HINT_AUGMENT_STREAM, fixed=self.fixed_hints))
         return build_sample(
             views,
             scene=scene,
@@ -148,6 +156,7 @@ class _ViewDataset(Dataset):
             hint_seed=self._seed(index, fixed=self.fixed_hints) if self.hint_options.guided else 0,
             jitter=self.color_jitter,
             jitter_rng=jitter_rng,
+            hint_rng=hint_rng,
         )
 
     def _needs(self, position: int) -> tuple[bool, bool]:
@@ -191,6 +200,9 @@ class MVSDataset(_ViewDataset):
             (that many drawn from the first ``source_pool`` listed sources, per epoch).
         source_pool: candidates of random source sampling.
         color_jitter: strength of per-view brightness/contrast/saturation jitter (0 = off).
+        hint_compat: "reference" aggregates/filters the hints as the authors' code does (or None).
+        hint_augment: per-sample random hint density (including none), noise and outliers:
+            a :class:`mvg.data.sample.HintAugment` or a mapping of its fields.
     """
 
     def __init__(
@@ -222,6 +234,8 @@ class MVSDataset(_ViewDataset):
         source_sampling: str = "first",
         source_pool: int = 10,
         color_jitter: float = 0.0,
+        hint_compat: str | None = None,
+        hint_augment: HintAugment | Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__(
             guidance=guidance, density=density, num_views=num_views, height=height, width=width, stride=stride,
@@ -229,6 +243,7 @@ class MVSDataset(_ViewDataset):
             hint_outliers=hint_outliers, hint_source=hint_source, min_track=min_track, max_reproj_error=max_reproj_error,
             seed=seed, fixed_hints=(split in ("val", "test")) if fixed_hints is None else fixed_hints,
             source_sampling=source_sampling, color_jitter=color_jitter,
+            hint_compat=hint_compat, hint_augment=hint_augment,
         )  # fmt: skip
         self.root = Path(root)
         self.split = split
@@ -390,12 +405,15 @@ class RGBDSequenceDataset(_ViewDataset):
         fixed_hints: bool = False,
         source_sampling: str = "first",
         color_jitter: float = 0.0,
+        hint_compat: str | None = None,
+        hint_augment: HintAugment | Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__(
             guidance=guidance, density=density, num_views=num_views, height=height, width=width, stride=stride,
             num_depths=num_depths, depth_range=depth_range, hint_pattern=hint_pattern, hint_noise=hint_noise,
             hint_outliers=hint_outliers, hint_source="gt", min_track=0, max_reproj_error=None, seed=seed,
             fixed_hints=fixed_hints, source_sampling=source_sampling, color_jitter=color_jitter,
+            hint_compat=hint_compat, hint_augment=hint_augment,
         )  # fmt: skip
         if poses not in POSE_CONVENTIONS:
             raise ValueError(f"poses: expected one of {POSE_CONVENTIONS} (the convention of the pose file), got {poses!r}")

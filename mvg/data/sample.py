@@ -8,7 +8,9 @@ returns numpy-free tensors that ``torch.utils.data.default_collate`` batches.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +28,67 @@ HINT_PATTERNS = ("uniform", "grid", "lines")
 #: Stream numbers of the per-sample random generators (``derive_seed(seed, epoch, index, stream)``).
 SOURCE_SAMPLING_STREAM = 1
 JITTER_STREAM = 2
+HINT_AUGMENT_STREAM = 3
+HINT_COMPAT = (None, "reference")
+
+
+@dataclass(frozen=True)
+class HintAugment:
+    """Per-sample random hint conditions for training models that survive missing or noisy hints.
+
+    Each sample draws, from its own generator (``derive_seed(seed, epoch, index, 3)``): with
+    probability ``empty`` no hints at all; otherwise a density log-uniform in ``density``, a
+    relative noise uniform in ``noise`` and an outlier fraction uniform in ``outliers``. The draws
+    replace :class:`HintOptions`' ``density``/``noise``/``outliers`` for that sample.
+
+    Attributes:
+        density: ``(min, max)`` fractions in (0, 1], min <= max.
+        empty: probability in [0, 1] of a sample without hints.
+        noise: ``(min, max)`` relative Gaussian noise std, >= 0.
+        outliers: ``(min, max)`` fractions in [0, 1].
+    """
+
+    density: tuple[float, float] = (0.03, 0.03)
+    empty: float = 0.0
+    noise: tuple[float, float] = (0.0, 0.0)
+    outliers: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        for name, low_bound, high_bound in (("density", 0.0, 1.0), ("noise", 0.0, math.inf), ("outliers", 0.0, 1.0)):
+            value = getattr(self, name)
+            try:
+                low, high = (float(v) for v in value)
+            except (TypeError, ValueError):
+                raise ValueError(f"hint_augment.{name}: expected (min, max), got {value!r}") from None
+            open_low = name == "density"
+            if not ((low > low_bound if open_low else low >= low_bound) and low <= high <= high_bound):
+                raise ValueError(
+                    f"hint_augment.{name}: expected {'0 <' if open_low else '0 <='} min <= max <= {high_bound:g}, got {value!r}"
+                )
+            object.__setattr__(self, name, (low, high))
+        if not (0.0 <= self.empty <= 1.0):
+            raise ValueError(f"hint_augment.empty: expected a probability in [0, 1], got {self.empty!r}")
+
+    @classmethod
+    def from_value(cls, value: "HintAugment | Mapping[str, Any] | None") -> "HintAugment | None":
+        """``value`` as a HintAugment (a mapping of its fields, e.g. from a YAML config) or None."""
+        if value is None or isinstance(value, HintAugment):
+            return value
+        if not isinstance(value, Mapping):
+            raise ValueError(f"hint_augment: expected a mapping of {sorted(f.name for f in fields(cls))}, got {value!r}")
+        unknown = sorted(set(value) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ValueError(f"hint_augment: unknown keys {unknown}; expected some of {sorted(f.name for f in fields(cls))}")
+        return cls(**value)
+
+    def draw(self, rng: np.random.Generator) -> tuple[float, float, float]:
+        """``(density, noise, outliers)`` of one sample (density 0: no hints)."""
+        empty = rng.random() < self.empty
+        low, high = self.density
+        density = float(np.exp(rng.uniform(np.log(low), np.log(high))))
+        noise = float(rng.uniform(*self.noise))
+        outliers = float(rng.uniform(*self.outliers))
+        return (0.0 if empty else density), noise, outliers
 
 
 @dataclass(frozen=True)
@@ -42,6 +105,9 @@ class HintOptions:
             (``hints/{id:08d}.npz``), and ``density``/``pattern``/``noise``/``outliers`` do not apply.
         min_track, max_reproj_error: SfM points with a shorter track or a larger reprojection error
             (pixels) are dropped (source "sfm").
+        compat: None (this project's aggregation and filter) or "reference" (the authors'
+            implementation's, see :func:`mvg.hints.aggregate_hints`), for "mvg"/"fmvg".
+        augment: per-sample random density/noise/outliers (:class:`HintAugment`), or None.
     """
 
     guidance: str = "none"
@@ -52,8 +118,13 @@ class HintOptions:
     source: str = "gt"
     min_track: int = 2
     max_reproj_error: float | None = None
+    compat: str | None = None
+    augment: HintAugment | None = None
 
     def __post_init__(self) -> None:
+        if self.compat not in HINT_COMPAT:
+            raise ValueError(f"hint_compat: expected one of {HINT_COMPAT}, got {self.compat!r}")
+        object.__setattr__(self, "augment", HintAugment.from_value(self.augment))
         if self.guidance not in GUIDANCE_MODES:
             raise ValueError(f"guidance: expected one of {GUIDANCE_MODES}, got {self.guidance!r}")
         if self.source not in HINT_SOURCES:
@@ -78,6 +149,15 @@ class HintOptions:
     @property
     def needs_all_views(self) -> bool:
         return self.guidance in ("mvg", "fmvg")
+
+    def for_sample(self, rng: np.random.Generator | None) -> "HintOptions":
+        """The options of one sample: ``augment``'s draws from ``rng`` replace density/noise/outliers."""
+        if self.augment is None or not self.guided or self.source != "gt":
+            return self
+        if rng is None:
+            raise ValueError("rng: required when hint_augment is set")
+        density, noise, outliers = self.augment.draw(rng)
+        return replace(self, density=density, noise=noise, outliers=outliers, augment=None)
 
 
 @dataclass
@@ -167,6 +247,7 @@ def make_hints(
         np.ascontiguousarray(intrinsics, np.float64),
         np.ascontiguousarray(cam_from_world, np.float64),
         filter="occlusion" if options.guidance == "fmvg" else None,
+        compat=options.compat,
         num_threads=num_threads,
     )
     return np.ascontiguousarray(aggregated[None], dtype=np.float32)
@@ -193,6 +274,7 @@ def build_sample(
     hint_seed: int,
     jitter: float = 0.0,
     jitter_rng: np.random.Generator | None = None,
+    hint_rng: np.random.Generator | None = None,
 ) -> dict[str, Any]:
     """The sample dict of ``views`` (view 0 = reference) at ``height x width`` (None: native, cropped to ``stride``).
 
@@ -218,7 +300,7 @@ def build_sample(
     from torch.utils.data import get_worker_info
 
     threads = 1 if get_worker_info() is not None else None
-    hint_map = make_hints(views, transform, depths, intrinsics, cam_from_world, hints, hint_seed, threads)
+    hint_map = make_hints(views, transform, depths, intrinsics, cam_from_world, hints.for_sample(hint_rng), hint_seed, threads)
     stages = stage_pyramid(intrinsics.astype(np.float32), ref_depth)
     return {
         "images": torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))),
@@ -238,7 +320,9 @@ def build_sample(
 
 __all__ = [
     "GUIDANCE_MODES",
+    "HINT_COMPAT",
     "HINT_PATTERNS",
+    "HintAugment",
     "HINT_SOURCES",
     "HintOptions",
     "RawView",
