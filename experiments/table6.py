@@ -1,0 +1,83 @@
+"""Paper Table 6 at CPU scale, and the paper's stated limitation: guidance at test-time hint
+densities, noise and outliers other than the training ones, and a model that survives them.
+
+Models (MVSNet, the protocol of ``runner.synth_row``, the same steps as Table 1):
+
+- ``t1-mvsnet-none``: unguided (Table 1's row);
+- ``t1-mvsnet-fmvg``: fmvg trained at a fixed 3 % (Table 1's row);
+- ``t6-mvsnet-fmvg-robust``: fmvg trained with per-sample random hints (``hint_augment``): no
+  hints at all with probability ``empty``, otherwise a density log-uniform in ``density``, relative
+  noise uniform in ``noise`` and an outlier fraction uniform in ``outliers``.
+
+Each is tested on the synthetic test scenes with fmvg hints at densities 0, 0.5, 1, 3 and 10 %,
+with 1 % and 3 % relative noise, and with 5 % outliers (at 3 %). The goal (issue 8, item 5):
+with no hints the robust model within 5 % of the unguided one, at 3 % at least as good as the
+fixed-density model.
+
+    python experiments/table6.py [--iters 600] [--report-only]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from runner import METRICS, Row, configure_logging, evaluate, markdown_table, result_rows, synth_row, synth_test, train
+from runner import write_results_section
+
+MODEL = "mvsnet"
+#: Training hint conditions of the robust model (see mvg.data.sample.HintAugment).
+AUGMENT = "{density: [0.005, 0.1], empty: 0.2, noise: [0.0, 0.03], outliers: [0.0, 0.05]}"
+#: Test conditions: name -> extra ``mvg eval`` arguments (fmvg hints, seed 0).
+CONDITIONS = {
+    "d0": ("--density", "0"),
+    "d0.005": ("--density", "0.005"),
+    "d0.01": ("--density", "0.01"),
+    "d0.03": ("--density", "0.03"),
+    "d0.1": ("--density", "0.1"),
+    "d0.03-noise0.01": ("--density", "0.03", "--data-option", "hint_noise=0.01"),
+    "d0.03-noise0.03": ("--density", "0.03", "--data-option", "hint_noise=0.03"),
+    "d0.03-outliers0.05": ("--density", "0.03", "--data-option", "hint_outliers=0.05"),
+}
+
+
+def rows(iters: int) -> list[Row]:
+    return [
+        synth_row(f"t1-{MODEL}-none", MODEL, "none", iters),
+        synth_row(f"t1-{MODEL}-fmvg", MODEL, "fmvg", iters),
+        synth_row(f"t6-{MODEL}-fmvg-robust", MODEL, "fmvg", iters, "--set", f"data.options.hint_augment={AUGMENT}"),
+    ]
+
+
+def report(iters: int) -> int:
+    names = [row.name for row in rows(iters)]
+    table = result_rows(names, [f"synth-{c}" for c in CONDITIONS])
+    if not table:
+        print("no results yet")
+        return 1
+    body = markdown_table(["row", "test", "images", *METRICS], table)
+    print(body)
+    write_results_section("Table 6: hint density, noise and outliers at test time (synthetic test scenes)", body)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--iters", type=int, default=600)
+    parser.add_argument("--report-only", action="store_true", help="only rebuild the table from experiments/results")
+    args = parser.parse_args(argv)
+    configure_logging()
+    if args.report_only:
+        return report(args.iters)
+    for row in rows(args.iters):
+        train(row)
+        for condition, extra in CONDITIONS.items():
+            # The unguided model ignores hints: one evaluation stands for every condition.
+            if row.name.endswith("-none") and condition != "d0.03":
+                continue
+            evaluate(row, synth_test("--guidance", "fmvg", *extra, name=f"synth-{condition}"))
+    return report(args.iters)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
