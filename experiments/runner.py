@@ -94,6 +94,34 @@ def evaluate(row: Row, test: Test, *, threads: int = 2) -> dict:
     return json.loads(result.read_text())
 
 
+def reconstruct(row: Row, scene: Path, *, threads: int = 2) -> dict:
+    """``mvg reconstruct --json`` of ``row``'s checkpoint on one scene (hints as trained; cached in
+    experiments/results/clouds): depth metrics and the fused cloud's accuracy/completeness."""
+    ckpt = RUNS / row.name / "last.pt"
+    result = RESULTS / "clouds" / f"{row.name}__{scene.name}.json"
+    if result.is_file() and ckpt.is_file() and result.stat().st_mtime >= ckpt.stat().st_mtime:
+        return json.loads(result.read_text())
+    if not ckpt.is_file():
+        raise FileNotFoundError(f"{ckpt}: train row {row.name!r} first")
+    result.parent.mkdir(parents=True, exist_ok=True)
+    out = RUNS / "recon" / row.name / scene.name
+    _mvg(["reconstruct", "--scene", str(scene), "--ckpt", str(ckpt), "--out", str(out), "--seed", "0", "--json", str(result)], threads)
+    return json.loads(result.read_text())
+
+
+def split_scenes(root: str | Path, split: str) -> list[Path]:
+    """The scene folders listed in ``root/<split>.txt``."""
+    root = Path(root)
+    return [root / line.strip() for line in (root / f"{split}.txt").read_text().splitlines() if line.strip()]
+
+
+def mean_cloud_metrics(row: Row, scenes: Sequence[Path], keys: Sequence[str] = ("accuracy", "completeness", "fscore")) -> dict:
+    """Mean over ``scenes`` of :func:`reconstruct`'s cloud metrics (scene units), with the scene count."""
+    clouds = [reconstruct(row, scene)["cloud"] for scene in scenes]
+    clouds = [c for c in clouds if c is not None]
+    return {"scenes": len(clouds), **{k: sum(c[k] for c in clouds) / max(1, len(clouds)) for k in keys}}
+
+
 def export_weights(row: Row, dest: Path) -> Path:
     """Write ``row``'s model without optimizer state (small enough to commit) to ``dest``."""
     from mvg.checkpoint import load_checkpoint, save_checkpoint

@@ -23,8 +23,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from runner import METRICS, REPO, Row, configure_logging, evaluate, export_weights, hololens_parts, hololens_test
-from runner import markdown_table, synth_row, synth_test, train, write_results_section
+from runner import METRICS, REPO, RESULTS, Row, configure_logging, evaluate, export_weights, hololens_parts
+from runner import hololens_test, markdown_table, mean_cloud_metrics, split_scenes, synth_data, synth_row, synth_test
+from runner import train, write_results_section
 
 
 def rows(model: str, guidances: list[str], iters: int, finetune_iters: int, finetune_root: str) -> list[Row]:
@@ -49,8 +50,6 @@ def report() -> int:
     """Print the table of every cached Table 4/5b result and write it to docs/RESULTS.md."""
     import json
 
-    from runner import RESULTS
-
     table = []
     for path in sorted(RESULTS.glob("t4-*__*.json")) + sorted(RESULTS.glob("t5b-*__*.json")):
         row, test = path.stem.split("__")
@@ -60,6 +59,14 @@ def report() -> int:
         print("no results yet")
         return 1
     body = markdown_table(["row", "test", "images", *METRICS], table)
+    clouds = sorted((RESULTS / "clouds").glob("t4-*__*.json")) if (RESULTS / "clouds").is_dir() else []
+    names = sorted({path.stem.split("__")[0] for path in clouds})
+    if names:
+        scenes = split_scenes(synth_data(), "test")
+        cloud_rows = [[name, *mean_cloud_metrics(Row(name, (), 0), scenes).values()] for name in names]
+        body += "\n\nFused point clouds of the synthetic test scenes (`mvg reconstruct --json`, hints as trained), "
+        body += "mean over scenes; accuracy/completeness in metres, F-score at 1 % of the scene size:\n\n"
+        body += markdown_table(["row", "scenes", "accuracy", "completeness", "fscore"], cloud_rows)
     print(body)
     write_results_section("Table 4 / 5b: unguided vs fmvg, synthetic training, HoloLens test", body)
     return 0
@@ -87,6 +94,8 @@ def main(argv: list[str] | None = None) -> int:
             tests = [test] if row.name.startswith("t5b") else [synth_test(), test]
             for t in tests:
                 evaluate(row, t)
+            if row.name.startswith("t4"):
+                mean_cloud_metrics(row, split_scenes(synth_data(), "test"))
         if model == "cas_mvsnet" and not args.train_only:
             for guidance in args.guidance:
                 export_weights(Row(f"t5b-{model}-{guidance}", (), 0), REPO / "checkpoints" / f"{model}-{guidance}.pt")

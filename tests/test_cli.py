@@ -106,7 +106,8 @@ def test_reconstruct_writes_depths_and_the_fused_cloud(workspace, tmp_path):
     out = tmp_path / "rec"
     scene = workspace["scene"]
     args = ["reconstruct", "--scene", str(scene), "--ckpt", str(workspace["ckpt"]), "--out", str(out)]
-    assert main([*args, "--min-confidence", "0", "--min-views", "1", "--device", "cpu"]) == 0
+    metrics_path = tmp_path / "rec.json"
+    assert main([*args, "--min-confidence", "0", "--min-views", "1", "--device", "cpu", "--json", str(metrics_path)]) == 0
     points, colors = read_ply(out / "fused.ply")
     assert len(sorted((out / "pictures").glob("*.png"))) == VIEWS
     # the same fusion from the written depth maps and the scene's cameras gives the same cloud
@@ -124,6 +125,31 @@ def test_reconstruct_writes_depths_and_the_fused_cloud(workspace, tmp_path):
     assert len(cloud) == len(points) > 0
     np.testing.assert_allclose(points, cloud.points, rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(colors, cloud.colors)
+    _check_cloud_metrics(json.loads(metrics_path.read_text()), scene, points)
+
+
+def _check_cloud_metrics(metrics, scene, points):
+    """The JSON's cloud metrics against the GT cloud back-projected here with numpy."""
+    from mvg.data.io import read_cam_file, read_pfm
+    from mvg.pointcloud import accuracy_completeness
+
+    reference = []
+    for vid in range(VIEWS):
+        cam = read_cam_file(scene / "cams" / f"{vid:08d}_cam.txt")
+        depth = read_pfm(scene / "depths" / f"{vid:08d}.pfm").astype(np.float64)
+        v, u = np.nonzero(depth > 0)
+        rays = np.linalg.inv(cam.intrinsics) @ np.stack([u, v, np.ones_like(u)]).astype(np.float64)
+        cam_points = rays * depth[v, u]
+        rot, t = cam.cam_from_world[:3, :3], cam.cam_from_world[:3, 3]
+        reference.append((rot.T @ (cam_points - t[:, None])).T)
+    reference = np.concatenate(reference)
+    scale = np.median(np.linalg.norm(reference - reference.mean(0), axis=1))
+    expected = accuracy_completeness(points, reference, max_distance=0.1 * scale, threshold=0.01 * scale)
+    assert metrics["points"] == len(points) and metrics["views"] == VIEWS
+    assert metrics["cloud"]["scale"] == pytest.approx(scale, rel=1e-6)
+    for key in ("accuracy", "completeness", "fscore"):
+        assert metrics["cloud"][key] == pytest.approx(getattr(expected, key), rel=1e-4, abs=1e-7), key
+    assert 0 < metrics["depth"]["err_rel_0.05"] <= 1
 
 
 def test_demo_with_packaged_checkpoints(workspace, tmp_path, monkeypatch, capsys):

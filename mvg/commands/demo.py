@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 from pathlib import Path
 from typing import Any
 
@@ -33,9 +32,13 @@ from mvg.commands.reconstruct import (
     add_fusion_arguments,
     check_scene,
     choose_hint_source,
+    cloud_metrics,
+    finite_json,
     fusion_config,
+    gt_cloud,
     packaged_checkpoint,
     predict_scene,
+    prediction_depth_metrics,
 )
 
 log = logging.getLogger(__name__)
@@ -56,45 +59,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_fusion_arguments(parser)
 
 
-def _gt_cloud(prediction: ScenePrediction) -> np.ndarray | None:
-    """World points of every view's GT depth (None without GT)."""
-    import torch
-
-    from mvg.geometry import depth_to_points
-
-    clouds = []
-    for view_id, gt in prediction.gt.items():
-        if gt is None:
-            return None
-        view = prediction.views[view_id]
-        pts = depth_to_points(
-            torch.from_numpy(gt.astype(np.float64))[None],
-            torch.from_numpy(view.intrinsics)[None],
-            torch.from_numpy(view.cam_from_world)[None],
-        )[0].numpy()
-        clouds.append(pts[gt > 0])
-    return np.concatenate(clouds) if clouds else None
-
-
-def _depth_metrics(prediction: ScenePrediction) -> dict[str, float] | None:
-    from mvg.evaluate import DepthMetrics
-
-    acc = DepthMetrics()
-    for view_id, view in prediction.views.items():
-        gt = prediction.gt[view_id]
-        if gt is None:
-            return None
-        acc.update(view.depth, gt, prediction.hints[view_id])
-    return acc.compute()
-
-
-def _cloud_metrics(points: np.ndarray, gt_cloud: np.ndarray, scale: float) -> dict[str, float]:
-    from mvg.pointcloud import accuracy_completeness
-
-    m = accuracy_completeness(points, gt_cloud, max_distance=0.1 * scale, threshold=0.01 * scale)
-    return {k: float(v) for k, v in m.to_dict().items()}
-
-
 def _print_results(depth: dict[str, dict[str, float]] | None, cloud: dict[str, dict[str, float]] | None) -> None:
     from mvg.evaluate import format_comparison
 
@@ -109,15 +73,6 @@ def _print_results(depth: dict[str, dict[str, float]] | None, cloud: dict[str, d
         print(f"{'metric':<22}" + "".join(f"{n:>14}" for n in names))
         for key in ("accuracy", "completeness", "overall", "precision", "recall", "fscore", "num_pred"):
             print(f"{key:<22}" + "".join(f"{cloud[n][key]:>14.4g}" for n in names))
-
-
-def _finite(value: Any) -> Any:
-    """``value`` with NaN floats replaced by None (JSON has no NaN)."""
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _checkpoints(args: argparse.Namespace) -> dict[str, Path]:
@@ -146,14 +101,12 @@ def _all_metrics(predictions: dict[str, ScenePrediction], clouds: dict[str, Any]
     """Depth metrics per network and point-cloud metrics against the GT depth of all views."""
     depth: dict[str, dict[str, float]] | None = {}
     for label, prediction in predictions.items():
-        m = _depth_metrics(prediction)
+        m = prediction_depth_metrics(prediction)
         depth = None if m is None or depth is None else {**depth, label: m}
-    gt_cloud = _gt_cloud(predictions["guided"])
+    reference = gt_cloud(predictions["guided"])
     cloud = None
-    if gt_cloud is not None and len(gt_cloud):
-        # distances relative to the scene's size: the median distance of its points to their centre
-        scale = float(np.median(np.linalg.norm(gt_cloud - gt_cloud.mean(0), axis=1)))
-        cloud = {label: _cloud_metrics(c.points, gt_cloud, scale) for label, c in clouds.items()}
+    if reference is not None and len(reference):
+        cloud = {label: cloud_metrics(c.points, reference) for label, c in clouds.items()}
     return {"depth": depth, "cloud": cloud}
 
 
@@ -196,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
     _write_panels(predictions["guided"], predictions["unguided"], out / "panels")
     metrics = _all_metrics(predictions, clouds)
     result = {"scene": str(scene_dir), **metrics}
-    atomic_write_text(out / "metrics.json", json.dumps(_finite(result), indent=2, allow_nan=False) + "\n")
+    atomic_write_text(out / "metrics.json", json.dumps(finite_json(result), indent=2, allow_nan=False) + "\n")
     _print_results(metrics["depth"], metrics["cloud"])
     print(f"\nwrote {out / 'guided.ply'}, {out / 'unguided.ply'}, {out / 'panels'}/, {out / 'metrics.json'}")
     return 0

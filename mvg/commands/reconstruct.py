@@ -14,11 +14,15 @@ PatchmatchNet's (used by the paper).
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from mvg.commands.eval import add_data_arguments, data_config, make_loader
 
@@ -79,6 +83,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", type=Path, required=True, help="scene folder (MVSNet layout)")
     parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: the packaged guided demo network)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: SCENE/mvg)")
+    parser.add_argument(
+        "--json", type=Path, default=None, metavar="FILE",
+        help="write depth metrics and point-cloud accuracy/completeness against the scene's GT depth",
+    )  # fmt: skip
     add_data_arguments(parser)
     add_fusion_arguments(parser)
 
@@ -151,6 +159,60 @@ def save_predictions(prediction: ScenePrediction, out: Path) -> None:
         save_png(out / "pictures" / f"{view_id:08d}.png", colorize_depth(view.depth, lo, hi))
 
 
+def gt_cloud(prediction: ScenePrediction) -> np.ndarray | None:
+    """``[N,3]`` world points of every view's GT depth (None if a view has no GT)."""
+    import torch
+
+    from mvg.geometry import depth_to_points
+
+    clouds = []
+    for view_id, gt in prediction.gt.items():
+        if gt is None:
+            return None
+        view = prediction.views[view_id]
+        pts = depth_to_points(
+            torch.from_numpy(gt.astype(np.float64))[None],
+            torch.from_numpy(view.intrinsics)[None],
+            torch.from_numpy(view.cam_from_world)[None],
+        )[0].numpy()
+        clouds.append(pts[gt > 0])
+    return np.concatenate(clouds) if clouds else None
+
+
+def prediction_depth_metrics(prediction: ScenePrediction) -> dict[str, float] | None:
+    """Depth metrics (:class:`mvg.evaluate.DepthMetrics`) over every view, None without GT."""
+    from mvg.evaluate import DepthMetrics
+
+    acc = DepthMetrics()
+    for view_id, view in prediction.views.items():
+        gt = prediction.gt[view_id]
+        if gt is None:
+            return None
+        acc.update(view.depth, gt, prediction.hints[view_id])
+    return acc.compute()
+
+
+def cloud_metrics(points: np.ndarray, reference: np.ndarray) -> dict[str, float]:
+    """Accuracy/completeness of ``points [N,3]`` against ``reference [M,3]`` (scene units), with
+    distances capped at 10 % and the F-score threshold at 1 % of the scene's size (the median
+    distance of the reference points to their centroid), so any scene unit works; ``scale`` is
+    that size."""
+    from mvg.pointcloud import accuracy_completeness
+
+    scale = float(np.median(np.linalg.norm(reference - reference.mean(0), axis=1)))
+    m = accuracy_completeness(points, reference, max_distance=0.1 * scale, threshold=0.01 * scale)
+    return {**{k: float(v) for k, v in m.to_dict().items()}, "scale": scale}
+
+
+def finite_json(value: Any) -> Any:
+    """``value`` with NaN/inf floats replaced by None, recursively (JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {k: finite_json(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def run(args: argparse.Namespace) -> int:
     """Predict, fuse, write the PLY; print the number of points."""
     from mvg.checkpoint import load_model
@@ -171,4 +233,23 @@ def run(args: argparse.Namespace) -> int:
     cloud = fuse_depth_maps(prediction.views, pairs, fusion)
     write_ply(out / "fused.ply", cloud.points, cloud.colors)
     print(f"{out / 'fused.ply'}: {len(cloud)} points from {len(prediction.views)} views")
+    if args.json is not None:
+        _write_metrics(args.json, args.scene, prediction, cloud.points)
     return 0
+
+
+def _write_metrics(path: Path, scene: Path, prediction: ScenePrediction, points: np.ndarray) -> None:
+    """``path``: the scene's depth metrics and the fused cloud's accuracy/completeness against the
+    GT depth of all views (null where the scene has no GT depth)."""
+    from mvg.fsutil import atomic_write_text
+
+    reference = gt_cloud(prediction)
+    result = {
+        "scene": str(scene),
+        "views": len(prediction.views),
+        "points": int(len(points)),
+        "depth": prediction_depth_metrics(prediction),
+        "cloud": cloud_metrics(points, reference) if reference is not None and len(reference) else None,
+    }
+    atomic_write_text(path, json.dumps(finite_json(result), indent=2, allow_nan=False) + "\n")
+    log.info("metrics: %s", path)

@@ -1,0 +1,68 @@
+"""Paper Table 3 at CPU scale: CAS-MVSNet-fmvg guided at stage 1, 2, 3 or all, and nearest vs
+sparse-aware hint downsampling.
+
+Rows (``runner.synth_row`` protocol, fmvg hints at 3 %, the same steps for every row):
+``t3-cas_mvsnet-s1``, ``-s2``, ``-s3`` (only that stage's cost volume is modulated; 1 = the
+coarsest, 1/4 resolution), ``-all`` (every stage), and ``-all-nearest`` (every stage, hints brought
+to a stage's resolution by plain nearest subsampling, as the authors' code, instead of the nearest
+valid hint of each block). Tested on the synthetic test scenes and on the HoloLens test part.
+
+    python experiments/table3.py [--iters 300] [--rows s1 s2 ...] [--report-only]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from runner import METRICS, Row, configure_logging, evaluate, hololens_parts, hololens_test, markdown_table
+from runner import result_rows, synth_row, synth_test, train, write_results_section
+
+MODEL = "cas_mvsnet"
+ROWS = {
+    "s1": ("--stages", "1"),
+    "s2": ("--stages", "2"),
+    "s3": ("--stages", "3"),
+    "all": ("--stages", "all"),
+    "all-nearest": ("--stages", "all", "--downsample", "nearest"),
+}
+TESTS = ("synth-test", "hololens-test")
+
+
+def row(key: str, iters: int) -> Row:
+    return synth_row(f"t3-{MODEL}-{key}", MODEL, "fmvg", iters, *ROWS[key])
+
+
+def report() -> int:
+    table = result_rows([f"t3-{MODEL}-{key}" for key in ROWS], TESTS)
+    if not table:
+        print("no results yet")
+        return 1
+    body = markdown_table(["row", "test", "images", *METRICS], table)
+    print(body)
+    write_results_section("Table 3: CAS-MVSNet-fmvg, guided stages and hint downsampling", body)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--iters", type=int, default=300)
+    parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
+    parser.add_argument("--train-only", action="store_true")
+    parser.add_argument("--report-only", action="store_true", help="only rebuild the table from experiments/results")
+    args = parser.parse_args(argv)
+    configure_logging()
+    if args.report_only:
+        return report()
+    _, test_root = hololens_parts(0.6)
+    for key in args.rows:
+        trained = row(key, args.iters)
+        train(trained)
+        if not args.train_only:
+            evaluate(trained, synth_test())
+            evaluate(trained, hololens_test(test_root))
+    return report()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
