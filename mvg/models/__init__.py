@@ -44,6 +44,12 @@ def _d2hc_rmvsnet() -> type[MVSModel]:
     return D2HCRMVSNet
 
 
+def _guidenet() -> type[MVSModel]:
+    from mvg.models.guidenet import GuideNet
+
+    return GuideNet
+
+
 #: name -> function returning the model class (the modules import on first use).
 MODELS: dict[str, Callable[[], type[MVSModel]]] = {
     "mvsnet": _mvsnet,
@@ -51,6 +57,7 @@ MODELS: dict[str, Callable[[], type[MVSModel]]] = {
     "ucsnet": _ucsnet,
     "patchmatchnet": _patchmatchnet,
     "d2hc_rmvsnet": _d2hc_rmvsnet,
+    "guidenet": _guidenet,  # depth completion from the reference image + hints (paper Table 2)
 }
 
 
