@@ -22,8 +22,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from runner import METRICS, Row, configure_logging, evaluate, markdown_table, result_rows, synth_row, synth_test, train
-from runner import write_results_section
+from runner import METRICS, Row, configure_logging, evaluate, hololens_parts, hololens_test, markdown_table, result_rows
+from runner import synth_row, synth_test, train, write_results_section
 
 MODEL = "mvsnet"
 #: Training hint conditions of the robust model (see mvg.data.sample.HintAugment).
@@ -49,9 +49,17 @@ def rows(iters: int) -> list[Row]:
     ]
 
 
+#: Conditions also tested on the HoloLens test part (real sensor depth, no fine-tuning).
+HOLOLENS_CONDITIONS = ("d0", "d0.03")
+
+
+def test_names() -> list[str]:
+    return [f"synth-{c}" for c in CONDITIONS] + [f"hololens-{c}" for c in HOLOLENS_CONDITIONS]
+
+
 def report(iters: int) -> int:
     names = [row.name for row in rows(iters)]
-    table = result_rows(names, [f"synth-{c}" for c in CONDITIONS])
+    table = result_rows(names, test_names())
     if not table:
         print("no results yet")
         return 1
@@ -69,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging()
     if args.report_only:
         return report(args.iters)
+    _, test_root = hololens_parts(0.6)
     for row in rows(args.iters):
         train(row)
         for condition, extra in CONDITIONS.items():
@@ -76,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
             if row.name.endswith("-none") and condition != "d0.03":
                 continue
             evaluate(row, synth_test("--guidance", "fmvg", *extra, name=f"synth-{condition}"))
+            if condition in HOLOLENS_CONDITIONS:
+                evaluate(row, hololens_test(test_root, "--guidance", "fmvg", *extra, name=f"hololens-{condition}"))
     return report(args.iters)
 
 

@@ -1,17 +1,15 @@
-//! The aggregated reference map of one sample: depth per pixel plus, for each pixel, which
-//! hint put it there (a reference hint, or a projected hit with its source view and the
-//! sub-pixel offset lost by rounding).
+//! The aggregated reference map of one sample: depth per pixel, the bitmap of the pixels that
+//! hold one of the reference's own hints, and the projected hints that hold their pixel (with
+//! their source view and the sub-pixel offset lost by rounding), grouped by row.
 
-/// Tag of a pixel with no hint.
-pub const NONE: u32 = u32::MAX;
-/// Tag of a pixel holding a hint of the reference view itself.
-pub const REF: u32 = u32::MAX - 1;
+use crate::bits::RowBits;
 
 /// A hint projected from a source view into the reference view.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Hit {
-    /// Row-major index of the reference pixel it landed on.
-    pub target: u32,
+pub(crate) struct Hit {
+    /// Reference pixel it landed on: row and column.
+    pub row: u32,
+    pub col: u32,
     /// Depth in the reference camera.
     pub z: f32,
     /// Sub-pixel offset `projected - rounded` in x (columns) and y (rows), each in `[-0.5, 0.5]`.
@@ -21,65 +19,97 @@ pub struct Hit {
     pub view: u16,
 }
 
-/// One sample's aggregated map. `depth[p] > 0` exactly where `tags[p] != NONE`; `hits` may
-/// hold hits that lost their pixel to a nearer one (their tag points elsewhere).
-pub struct HintMap<'a> {
+impl Hit {
+    /// Row-major index of its pixel in a map `width` wide.
+    #[inline]
+    pub fn pixel(&self, width: usize) -> usize {
+        self.row as usize * width + self.col as usize
+    }
+}
+
+/// One sample's aggregated map. `depth[p] > 0` exactly where `p` holds a reference hint (a bit
+/// of `references`) or a projected hint (one of `winners`), never both.
+pub(crate) struct HintMap<'a> {
     pub height: usize,
     pub width: usize,
     pub depth: &'a mut [f32],
-    /// `NONE`, `REF`, or an index into `hits`.
-    pub tags: Vec<u32>,
-    pub hits: Vec<Hit>,
+    pub references: RowBits,
+    /// The projected hints that hold their pixel, grouped by row: those of row `v` are
+    /// `winners[starts[v]..starts[v + 1]]`.
+    pub winners: Vec<Hit>,
+    pub starts: Vec<usize>,
 }
 
-impl HintMap<'_> {
-    /// Source view of pixel `p`: -1 none, 0 reference, `v` a source view.
-    pub fn source(&self, p: usize) -> i32 {
-        match self.tags[p] {
-            NONE => -1,
-            REF => 0,
-            i => i32::from(self.hits[i as usize].view),
+impl<'a> HintMap<'a> {
+    /// The map of `depth` with the reference hints `references` and the projected hints
+    /// `winners` (any order; grouped by row here with a stable counting sort).
+    pub fn new(
+        height: usize,
+        width: usize,
+        depth: &'a mut [f32],
+        references: RowBits,
+        winners: &[Hit],
+    ) -> Self {
+        let mut starts = vec![0usize; height + 1];
+        for hit in winners {
+            starts[hit.row as usize + 1] += 1;
+        }
+        for v in 0..height {
+            starts[v + 1] += starts[v];
+        }
+        let mut next = starts.clone();
+        let mut grouped = winners.to_vec();
+        for hit in winners {
+            let slot = &mut next[hit.row as usize];
+            grouped[*slot] = *hit;
+            *slot += 1;
+        }
+        Self {
+            height,
+            width,
+            depth,
+            references,
+            winners: grouped,
+            starts,
         }
     }
 
-    /// Sub-pixel position `(x, y)` of the hint at pixel `p` (the pixel centre for reference hints).
+    /// The projected hints that hold a pixel of row `v`.
     #[inline]
-    pub fn position(&self, p: usize) -> (f64, f64) {
-        let (u, v) = ((p % self.width) as f64, (p / self.width) as f64);
-        match self.tags[p] {
-            NONE | REF => (u, v),
-            i => {
-                let h = &self.hits[i as usize];
-                (u + f64::from(h.dx), v + f64::from(h.dy))
-            }
-        }
+    pub fn row_winners(&self, v: usize) -> &[Hit] {
+        &self.winners[self.starts[v]..self.starts[v + 1]]
     }
 
-    /// The projected hints that hold their pixel, in the order they were recorded.
-    pub fn winners(&self) -> impl Iterator<Item = &Hit> + '_ {
-        self.hits
-            .iter()
-            .enumerate()
-            .filter(|(i, h)| self.tags[h.target as usize] == *i as u32)
-            .map(|(_, h)| h)
+    /// Sub-pixel position `(x, y)` of the hint at (row `v`, column `u`): the pixel centre for a
+    /// reference hint (or no hint), else where the projected hint landed.
+    pub fn position(&self, v: usize, u: usize) -> (f64, f64) {
+        let centre = (u as f64, v as f64);
+        if self.references.contains(v, u) {
+            return centre;
+        }
+        match self.row_winners(v).iter().find(|h| h.col as usize == u) {
+            Some(h) => (centre.0 + f64::from(h.dx), centre.1 + f64::from(h.dy)),
+            None => centre,
+        }
     }
 
     /// Removes the hints at the given pixels.
     pub fn remove(&mut self, pixels: &[u32]) {
         for &p in pixels {
             self.depth[p as usize] = 0.0;
-            self.tags[p as usize] = NONE;
         }
     }
 
     /// Writes the source map (`-1` none, `0` reference, `v` source view).
     pub fn write_sources(&self, out: &mut [i32]) {
-        for (o, &t) in out.iter_mut().zip(&self.tags) {
-            *o = match t {
-                NONE => -1,
-                REF => 0,
-                i => i32::from(self.hits[i as usize].view),
-            };
+        for (o, &d) in out.iter_mut().zip(self.depth.iter()) {
+            *o = if d > 0.0 { 0 } else { -1 };
+        }
+        for hit in &self.winners {
+            let p = hit.pixel(self.width);
+            if self.depth[p] > 0.0 {
+                out[p] = i32::from(hit.view);
+            }
         }
     }
 }
