@@ -9,6 +9,7 @@ is newer. The scripts print their tables and write them to docs/RESULTS.md secti
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import os
@@ -256,6 +257,27 @@ def result_rows(names: Sequence[str], tests: Sequence[str], metrics: Sequence[st
                 values = json.loads(path.read_text())
                 table.append([name, test, values["images"], *(values[m] for m in metrics)])
     return table
+
+
+def publish(title: str, names: Sequence[str], tests: Sequence[str], *, note: str = "") -> int:
+    """Print the table of the cached results of rows ``names`` on ``tests`` and write it (with
+    ``note`` below it) to the docs/RESULTS.md section ``title``; 1 if there is none yet."""
+    table = result_rows(names, tests)
+    if not table:
+        print("no results yet")
+        return 1
+    body = markdown_table(["row", "test", "images", *METRICS], table) + (f"\n\n{note}" if note else "")
+    print(body)
+    write_results_section(title, body)
+    return 0
+
+
+def experiment_parser(doc: str | None, iters: int) -> argparse.ArgumentParser:
+    """The options every table script has: ``--iters`` and ``--report-only``."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--iters", type=int, default=iters, help="training steps of every row")
+    parser.add_argument("--report-only", action="store_true", help="only rebuild the table from experiments/results")
+    return parser
 
 
 def configure_logging() -> None:

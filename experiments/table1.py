@@ -21,12 +21,11 @@ part, with the hints it was trained with.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
-from runner import METRICS, RESULTS, Row, configure_logging, evaluate, hololens_parts, hololens_test, markdown_table
-from runner import result_rows, synth_data, synth_row, synth_test, train, write_results_section
+from runner import RESULTS, Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
+from runner import synth_data, synth_row, synth_test, train
 
 MODEL = "mvsnet"
 ROW_KEYS = ("none", "g", "mvg", "fmvg", "g-dense", "mvg-ref", "fmvg-ref")
@@ -68,21 +67,12 @@ def row_spec(key: str, iters: int, root: str) -> tuple[Row, tuple[str, ...]]:
 
 def report() -> int:
     names = [f"t1-{MODEL}-{key}" for key in ROW_KEYS]
-    table = result_rows(names, TESTS)
-    if not table:
-        print("no results yet")
-        return 1
-    body = markdown_table(["row", "test", "images", *METRICS], table)
-    print(body)
-    write_results_section("Table 1: MVSNet ablation of the guidance (synthetic training)", body)
-    return 0
+    return publish("Table 1: MVSNet ablation of the guidance (synthetic training)", names, TESTS)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--iters", type=int, default=600)
+    parser = experiment_parser(__doc__, 600)
     parser.add_argument("--rows", nargs="+", default=list(ROW_KEYS), choices=ROW_KEYS)
-    parser.add_argument("--report-only", action="store_true", help="only rebuild the table from experiments/results")
     args = parser.parse_args(argv)
     configure_logging()
     if args.report_only:

@@ -12,11 +12,10 @@ valid hint of each block). Tested on the synthetic test scenes and on the HoloLe
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from runner import METRICS, Row, configure_logging, evaluate, hololens_parts, hololens_test, markdown_table
-from runner import result_rows, synth_row, synth_test, train, write_results_section
+from runner import Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
+from runner import synth_row, synth_test, train
 
 MODEL = "cas_mvsnet"
 ROWS = {
@@ -34,22 +33,13 @@ def row(key: str, iters: int) -> Row:
 
 
 def report() -> int:
-    table = result_rows([f"t3-{MODEL}-{key}" for key in ROWS], TESTS)
-    if not table:
-        print("no results yet")
-        return 1
-    body = markdown_table(["row", "test", "images", *METRICS], table)
-    print(body)
-    write_results_section("Table 3: CAS-MVSNet-fmvg, guided stages and hint downsampling", body)
-    return 0
+    return publish("Table 3: CAS-MVSNet-fmvg, guided stages and hint downsampling", [f"t3-{MODEL}-{key}" for key in ROWS], TESTS)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--iters", type=int, default=300)
+    parser = experiment_parser(__doc__, 300)
     parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
     parser.add_argument("--train-only", action="store_true")
-    parser.add_argument("--report-only", action="store_true", help="only rebuild the table from experiments/results")
     args = parser.parse_args(argv)
     configure_logging()
     if args.report_only:

@@ -20,10 +20,10 @@ Rows are resumable (see experiments/runner.py). The CAS-MVSNet rows feed the shi
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from runner import METRICS, REPO, RESULTS, Row, configure_logging, evaluate, export_weights, hololens_parts
+from runner import METRICS, REPO, RESULTS, Row, configure_logging, evaluate, experiment_parser, export_weights
+from runner import hololens_parts
 from runner import hololens_test, markdown_table, mean_cloud_metrics, split_scenes, synth_data, synth_row, synth_test
 from runner import train, write_results_section
 
@@ -73,13 +73,11 @@ def report() -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = experiment_parser(__doc__, 1500)
     parser.add_argument("--models", nargs="+", default=["cas_mvsnet"])
-    parser.add_argument("--iters", type=int, default=1500)
     parser.add_argument("--finetune-iters", type=int, default=300)
     parser.add_argument("--guidance", nargs="+", default=["none", "fmvg"], help="rows to run (one process each)")
     parser.add_argument("--train-only", action="store_true")
-    parser.add_argument("--report-only", action="store_true", help="only rebuild the table from experiments/results")
     args = parser.parse_args(argv)
     configure_logging()
     if args.report_only:

@@ -19,11 +19,10 @@ fixed-density model.
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from runner import METRICS, Row, configure_logging, evaluate, hololens_parts, hololens_test, markdown_table, result_rows
-from runner import synth_row, synth_test, train, write_results_section
+from runner import Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
+from runner import synth_row, synth_test, train
 
 MODEL = "mvsnet"
 #: Training hint conditions of the robust model (see mvg.data.sample.HintAugment).
@@ -59,20 +58,11 @@ def test_names() -> list[str]:
 
 def report(iters: int) -> int:
     names = [row.name for row in rows(iters)]
-    table = result_rows(names, test_names())
-    if not table:
-        print("no results yet")
-        return 1
-    body = markdown_table(["row", "test", "images", *METRICS], table)
-    print(body)
-    write_results_section("Table 6: hint density, noise and outliers at test time (synthetic test scenes)", body)
-    return 0
+    return publish("Table 6: hint density, noise and outliers at test time (synthetic test scenes)", names, test_names())
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--iters", type=int, default=600)
-    parser.add_argument("--report-only", action="store_true", help="only rebuild the table from experiments/results")
+    parser = experiment_parser(__doc__, 600)
     args = parser.parse_args(argv)
     configure_logging()
     if args.report_only:
