@@ -60,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="YAML file with sections model, data, train")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a setting, e.g. train.lr=1e-4")
     model = parser.add_argument_group("model")
-    model.add_argument("--model", help="network: mvsnet, cas_mvsnet, ucsnet, patchmatchnet, d2hc_rmvsnet")
+    model.add_argument("--model", help="network: mvsnet, cas_mvsnet, ucsnet, patchmatchnet, d2hc_rmvsnet, guidenet (depth completion)")
     model.add_argument("--stages", help="guided stages, 1-based coarse to fine: 'all' or e.g. '1,3'")
     model.add_argument("--k", type=float, help="modulation peak height (paper: 10)")
     model.add_argument("--c", type=float, help="modulation Gaussian width, in --c-units")
