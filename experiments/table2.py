@@ -7,6 +7,8 @@ Rows (``runner.synth_row`` protocol: synthetic train split, Adam 1e-3, batch 1):
   view's own 3 % hints and its image (the usual depth-completion setting);
 - ``t2-guidenet-fmvg``: the same network with the filtered multi-view hints (fmvg), the exact
   input the guided MVS networks get, plus the reference image;
+- ``t2-interp-fmvg``: no network: the fmvg hints linearly interpolated over their Delaunay
+  triangulation (nearest hint outside it), the floor any completion network must beat;
 - for comparison, Table 1's ``t1-mvsnet-fmvg`` and Table 4's ``t4-cas_mvsnet-fmvg`` (run those
   scripts first; their rows are read from the cache).
 
@@ -15,17 +17,68 @@ Rows (``runner.synth_row`` protocol: synthetic train split, Adam 1e-3, batch 1):
 
 from __future__ import annotations
 
+import json
 import sys
 
-from runner import configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish, synth_row
-from runner import synth_test, train
+import numpy as np
+from runner import RESULTS, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
+from runner import synth_data, synth_row, synth_test, train
+
+from mvg.config import DataConfig
 
 TESTS = ("synth-test", "hololens-test")
 COMPARED = ("t1-mvsnet-fmvg", "t4-cas_mvsnet-fmvg")
 
 
+def interpolate_hints(hints: np.ndarray) -> np.ndarray:
+    """``[H,W]`` dense depth from the ``[H,W]`` sparse ``hints`` (0 = none): linear over their
+    Delaunay triangulation, the nearest hint outside the convex hull; zeros without hints."""
+    from scipy.interpolate import griddata
+
+    v, u = np.nonzero(hints > 0)
+    if len(v) < 3:
+        return np.full_like(hints, hints[v, u].mean() if len(v) else 0.0)
+    points, values = np.stack([v, u], 1), hints[v, u]
+    grid_v, grid_u = np.mgrid[0 : hints.shape[0], 0 : hints.shape[1]]
+    dense = griddata(points, values, (grid_v, grid_u), method="linear")
+    nearest = griddata(points, values, (grid_v, grid_u), method="nearest")
+    return np.where(np.isfinite(dense), dense, nearest).astype(np.float32)
+
+
+def interpolation_row(name: str, data: DataConfig) -> dict:
+    """Depth metrics of :func:`interpolate_hints` on every sample of ``data`` (cached like an evaluation)."""
+    from mvg.evaluate import DepthMetrics
+    from mvg.fsutil import atomic_write_text
+    from mvg.train import build_dataset
+
+    path = RESULTS / f"t2-interp-fmvg__{name}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    dataset = build_dataset(data)
+    metrics = DepthMetrics()
+    for index in range(len(dataset)):
+        sample = dataset[index]
+        hints = sample["hints"][0].numpy()
+        metrics.update(interpolate_hints(hints), sample["depth"].numpy() * sample["mask"].numpy(), hints)
+    result = {**metrics.compute(), "images": len(dataset)}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def interpolation_tests(test_root: str) -> dict[str, DataConfig]:
+    """The data of ``synth-test`` and ``hololens-test`` with fmvg hints, as ``mvg eval`` builds them."""
+    holo = {"keyframes": "keyframes.txt", "height": 128, "width": 192}
+    return {
+        "synth-test": DataConfig(root=synth_data(), guidance="fmvg", num_views=5, split="test", seed=0),
+        "hololens-test": DataConfig(
+            root=test_root, layout="rgbd", guidance="fmvg", num_views=4, seed=0, poses="world_from_cam", options=holo
+        ),
+    }
+
+
 def report() -> int:
-    names = ["t2-guidenet-g", "t2-guidenet-fmvg", *COMPARED]
+    names = ["t2-interp-fmvg", "t2-guidenet-g", "t2-guidenet-fmvg", *COMPARED]
     return publish("Table 2: guided depth completion vs guided MVS (synthetic training)", names, TESTS)
 
 
@@ -40,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         train(row)
         evaluate(row, synth_test())
         evaluate(row, hololens_test(test_root))
+    for name, data in interpolation_tests(str(test_root)).items():
+        interpolation_row(name, data)
     return report()
 
 
