@@ -1,17 +1,23 @@
 """Paper Table 3 at CPU scale: CAS-MVSNet-fmvg guided at stage 1, 2, 3 or all, and nearest vs
 sparse-aware hint downsampling.
 
-Rows (``runner.synth_row`` protocol, fmvg hints at 3 %, the same steps for every row):
+Rows (``runner.synth_row`` protocol, fmvg hints at 3 %, the same steps for every row), each
+initialised from Table 4's unguided ``t4-cas_mvsnet-none`` and trained guided from there (a
+guided fine-tuning of a pre-trained network; training five CAS-MVSNets from scratch does not fit
+the 2-core budget):
 ``t3-cas_mvsnet-s1``, ``-s2``, ``-s3`` (only that stage's cost volume is modulated; 1 = the
 coarsest, 1/4 resolution), ``-all`` (every stage), and ``-all-nearest`` (every stage, hints brought
 to a stage's resolution by plain nearest subsampling, as the authors' code, instead of the nearest
 valid hint of each block). Tested on the synthetic test scenes and on the HoloLens test part.
 
-    python experiments/table3.py [--iters 300] [--rows s1 s2 ...] [--report-only]
+    python experiments/table3.py [--iters 150] [--rows s1 s2 ...] [--report-only]
+
+(run ``experiments/table4.py`` first: it trains the unguided initialisation).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 from runner import Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
@@ -28,8 +34,11 @@ ROWS = {
 TESTS = ("synth-test", "hololens-test")
 
 
+INIT = f"t4-{MODEL}-none"
+
+
 def row(key: str, iters: int) -> Row:
-    return synth_row(f"t3-{MODEL}-{key}", MODEL, "fmvg", iters, *ROWS[key])
+    return dataclasses.replace(synth_row(f"t3-{MODEL}-{key}", MODEL, "fmvg", iters, *ROWS[key]), init=INIT)
 
 
 def report() -> int:
@@ -37,7 +46,7 @@ def report() -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = experiment_parser(__doc__, 300)
+    parser = experiment_parser(__doc__, 150)
     parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
     parser.add_argument("--train-only", action="store_true")
     args = parser.parse_args(argv)
