@@ -16,8 +16,8 @@ use crate::bits::RowBits;
 use crate::camera::{cameras_from_slices, round_pixel, round_pixel_parts, Camera, Projector};
 use crate::dims::{for_each_pair, Dims, Exec};
 use crate::error::{check_len, HintError};
-use crate::filter::{filter_clean, filter_reference, FilterParams, Reference};
-use crate::map::{HintMap, Hit, NONE, REF};
+use crate::filter::{filter_clean, filter_reference, FilterParams};
+use crate::map::{HintMap, Hit};
 use crate::sample::{for_each_valid, is_valid};
 
 /// Which behaviour to follow.
@@ -78,7 +78,8 @@ fn project_view(hints: &[f32], proj: &Projector, dims: Dims, view: u16, mut f: i
                 return;
             }
             f(Hit {
-                target: (vi * w + ui) as u32,
+                row: vi as u32,
+                col: ui as u32,
                 z: zf,
                 dx: (u - ur) as f32,
                 dy: (v - vr) as f32,
@@ -88,19 +89,20 @@ fn project_view(hints: &[f32], proj: &Projector, dims: Dims, view: u16, mut f: i
     }
 }
 
-/// Offers `hit` to the map under construction: it takes its pixel unless the pixel holds a
-/// reference hint or a projected hint that is at least as near.
+/// Offers `hit` to the map under construction (`depth`, holding the reference's hints marked
+/// in `references` and `0` where no hint is yet): it takes its pixel unless the pixel holds a
+/// reference hint or a projected hint that is at least as near. Takers are recorded in `takers`.
 #[inline]
-fn offer(tags: &mut [u32], depth: &mut [f32], hits: &mut Vec<Hit>, hit: Hit) {
-    let t = hit.target as usize;
-    let cur = tags[t];
-    // `depth[t]` is the depth of the hit that holds the pixel.
-    if cur == REF || (cur != NONE && !(hit.z < depth[t])) {
+fn offer(references: &RowBits, width: usize, depth: &mut [f32], takers: &mut Vec<Hit>, hit: Hit) {
+    if references.contains(hit.row as usize, hit.col as usize) {
         return;
     }
-    tags[t] = hits.len() as u32;
-    depth[t] = hit.z;
-    hits.push(hit);
+    let t = hit.pixel(width);
+    let held = depth[t];
+    if held == 0.0 || hit.z < held {
+        depth[t] = hit.z;
+        takers.push(hit);
+    }
 }
 
 /// Clean aggregation of one sample into `depth` (one map), returning the map.
@@ -108,7 +110,8 @@ fn offer(tags: &mut [u32], depth: &mut [f32], hits: &mut Vec<Hit>, hit: Hit) {
 /// Hits are offered view by view in row-major source order and only a strictly nearer one
 /// replaces a holder, so the winner of a pixel is the minimum over (depth, view, source
 /// index) whatever the scheduling; the parallel path projects the views concurrently and
-/// offers their hits in the same order.
+/// offers their hits in the same order. The depths of a pixel's takers strictly decrease, so
+/// its winner is the one taker whose depth it still holds.
 fn aggregate_clean<'a>(
     hints: &[f32],
     cams: &[Camera],
@@ -116,24 +119,22 @@ fn aggregate_clean<'a>(
     exec: Exec,
     depth: &'a mut [f32],
 ) -> HintMap<'a> {
-    let n = dims.pixels();
-    // Two branch-free passes (they vectorise): the reference's hints, then their tags.
-    for (o, &r) in depth.iter_mut().zip(&hints[..n]) {
-        *o = if (r > 0.0) & (r <= f32::MAX) { r } else { 0.0 };
-    }
-    let mut tags: Vec<u32> = depth
-        .iter()
-        .map(|&d| if d > 0.0 { REF } else { NONE })
-        .collect();
-    let mut hits: Vec<Hit> = Vec::new();
+    let (n, w) = (dims.pixels(), dims.width);
+    let references = RowBits::copy_hints(&hints[..n], w, depth);
+    let mut takers: Vec<Hit> = Vec::new();
     let source = |v: usize| &hints[v * n..(v + 1) * n];
     match exec {
         Exec::Serial => {
+            // A view's hits are listed before they are offered: the offers' loads of `depth`
+            // are then independent of each other and overlap.
+            let mut hits = Vec::new();
             for v in 1..dims.views {
                 let proj = Projector::new(&cams[0], &cams[v]);
-                project_view(source(v), &proj, dims, v as u16, |hit| {
-                    offer(&mut tags, depth, &mut hits, hit)
-                });
+                hits.clear();
+                project_view(source(v), &proj, dims, v as u16, |hit| hits.push(hit));
+                for &hit in &hits {
+                    offer(&references, w, depth, &mut takers, hit);
+                }
             }
         }
         Exec::Parallel => {
@@ -147,17 +148,12 @@ fn aggregate_clean<'a>(
                 })
                 .collect();
             for hit in per_view.into_iter().flatten() {
-                offer(&mut tags, depth, &mut hits, hit);
+                offer(&references, w, depth, &mut takers, hit);
             }
         }
     }
-    HintMap {
-        height: dims.height,
-        width: dims.width,
-        depth,
-        tags,
-        hits,
-    }
+    takers.retain(|hit| depth[hit.pixel(w)] == hit.z);
+    HintMap::new(dims.height, w, depth, references, &takers)
 }
 
 /// Pixel index the authors' code computes: round half to even, cast to int64 the way x86 does
@@ -173,6 +169,11 @@ pub fn reference_index(v: f64, n: usize) -> usize {
     };
     i.clamp(0, n as i64 - 1) as usize
 }
+
+/// Tags of the pixels of the authors' aggregation: none, a reference hint, else an index into
+/// its hits.
+const NONE: u32 = u32::MAX;
+const REF: u32 = u32::MAX - 1;
 
 /// The authors' aggregation of one sample (see the module docs).
 fn aggregate_reference<'a>(
@@ -221,7 +222,8 @@ fn aggregate_reference<'a>(
                 depth[t] = z;
                 tags[t] = hits.len() as u32;
                 hits.push(Hit {
-                    target: t as u32,
+                    row: (t / w) as u32,
+                    col: (t % w) as u32,
                     z,
                     dx: 0.0,
                     dy: 0.0,
@@ -232,13 +234,13 @@ fn aggregate_reference<'a>(
         }
         touched.clear();
     }
-    HintMap {
-        height: h,
-        width: w,
-        depth,
-        tags,
-        hits,
-    }
+    let references = RowBits::from_fn(h, w, |p| tags[p] == REF);
+    let winners: Vec<Hit> = tags
+        .iter()
+        .filter(|&&t| t != NONE && t != REF)
+        .map(|&t| hits[t as usize])
+        .collect();
+    HintMap::new(h, w, depth, references, &winners)
 }
 
 /// Aggregates `hints` (`[batch, views, height, width]`) into the reference view of each sample
@@ -276,16 +278,7 @@ pub fn aggregate_hints(
         };
         if let Some(f) = &params.filter {
             let removed = match params.mode {
-                Mode::Clean => {
-                    // The reference's hints are those of the input's view 0.
-                    let values = &sample_hints[..n];
-                    let bits = RowBits::of_hints(values, dims.width);
-                    let reference = Reference {
-                        values,
-                        bits: &bits,
-                    };
-                    filter_clean(&map, reference, sample_cams, f, exec)
-                }
+                Mode::Clean => filter_clean(&map, sample_cams, f, exec),
                 Mode::Reference => filter_reference(map.depth, &sample_cams[0], map.width, f),
             };
             map.remove(&removed);

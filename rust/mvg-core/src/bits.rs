@@ -10,6 +10,48 @@ use crate::sample::valid_mask;
 /// Largest side of a window that a [`Band`] can hold (one bit per row in a 64-bit word).
 pub const MAX_WINDOW: usize = 63;
 
+/// Bit `j` set when byte `j` of `bytes` (each 0 or 1) is 1: byte `j` times `2^(56 - 7 j)`
+/// lands on bit `56 + j`, and no two partial products meet or carry into the top byte. With
+/// the bytes computed by a plain loop this is the branch-free form the compiler vectorises.
+#[inline(always)]
+pub(crate) fn byte_mask(bytes: [u8; 8]) -> u64 {
+    u64::from_le_bytes(bytes).wrapping_mul(0x0102_0408_1020_4080) >> 56
+}
+
+/// Words per group of [`for_each_set_bit`].
+pub(crate) const GROUP_WORDS: usize = 8;
+
+/// Calls `f(position)` for the set bits of `words` (at most [`GROUP_WORDS`]; bit `j` of word
+/// `k` is position `64 k + j`), in increasing order. The positions are listed first, each
+/// word's first four unconditionally (a slot past the count is overwritten or ignored) and
+/// the rare others in a loop, then visited: one data-dependent loop exit per group, not one
+/// per word.
+#[inline(always)]
+pub(crate) fn for_each_set_bit(words: &[u64], mut f: impl FnMut(usize)) {
+    let mut found = [0u16; 64 * GROUP_WORDS + 4];
+    let mut count = 0;
+    for (k, &word) in words.iter().take(GROUP_WORDS).enumerate() {
+        let mut word = word;
+        let total = word.count_ones() as usize;
+        // At most 64 * 7 + 64 = 512: fits u16.
+        let base = (64 * k) as u16;
+        for slot in &mut found[count..count + 4] {
+            *slot = base + word.trailing_zeros() as u16;
+            word &= word.wrapping_sub(1);
+        }
+        let mut next = count + 4;
+        while word != 0 {
+            found[next] = base + word.trailing_zeros() as u16;
+            word &= word - 1;
+            next += 1;
+        }
+        count += total;
+    }
+    for &j in &found[..count] {
+        f(usize::from(j));
+    }
+}
+
 /// One bit per pixel, row by row (set: the pixel holds a hint).
 pub(crate) struct RowBits {
     words_per_row: usize,
@@ -17,20 +59,17 @@ pub(crate) struct RowBits {
 }
 
 impl RowBits {
-    /// The bitmap of `values` (`height * width`, row-major).
-    pub(crate) fn of_hints(values: &[f32], width: usize) -> Self {
+    /// The bitmap of the hints of `values` (`height * width`, row-major), writing them to `out`
+    /// (same size) with every value that is not a hint replaced by `0.0`; one pass, no branches.
+    pub(crate) fn copy_hints(values: &[f32], width: usize, out: &mut [f32]) -> Self {
         let words_per_row = width.div_ceil(64);
         let mut bits = Vec::with_capacity(words_per_row * (values.len() / width.max(1)));
-        for row in values.chunks_exact(width) {
-            for piece in row.chunks(64) {
-                let mut word = 0u64;
-                for (k, block) in piece.chunks(16).enumerate() {
-                    // Blocks of +0.0 (most of a sparse map) need no mask.
-                    if block.iter().fold(0u32, |b, d| b | d.to_bits()) != 0 {
-                        word |= u64::from(valid_mask(block)) << (16 * k);
-                    }
+        for (row, out_row) in values.chunks_exact(width).zip(out.chunks_exact_mut(width)) {
+            for (piece, out_piece) in row.chunks(64).zip(out_row.chunks_mut(64)) {
+                for (o, &d) in out_piece.iter_mut().zip(piece) {
+                    *o = if (d > 0.0) & (d <= f32::MAX) { d } else { 0.0 };
                 }
-                bits.push(word);
+                bits.push(valid_mask(piece));
             }
         }
         Self {
@@ -39,16 +78,39 @@ impl RowBits {
         }
     }
 
+    /// The bitmap of the pixels `p` of a `height x width` map (row-major) with `keep(p)`.
+    pub(crate) fn from_fn(
+        height: usize,
+        width: usize,
+        mut keep: impl FnMut(usize) -> bool,
+    ) -> Self {
+        let words_per_row = width.div_ceil(64);
+        let mut bits = vec![0u64; words_per_row * height];
+        for row in 0..height {
+            for col in 0..width {
+                if keep(row * width + col) {
+                    bits[row * words_per_row + col / 64] |= 1u64 << (col % 64);
+                }
+            }
+        }
+        Self {
+            words_per_row,
+            bits,
+        }
+    }
+
+    /// Whether (row, column) holds a hint.
+    #[inline]
+    pub(crate) fn contains(&self, row: usize, column: usize) -> bool {
+        (self.bits[row * self.words_per_row + column / 64] >> (column % 64)) & 1 != 0
+    }
+
     /// Calls `f(column)` for the hints of `row`, left to right.
     #[inline]
     pub(crate) fn for_each_in_row(&self, row: usize, mut f: impl FnMut(usize)) {
         let words = &self.bits[row * self.words_per_row..(row + 1) * self.words_per_row];
-        for (k, &word) in words.iter().enumerate() {
-            let mut word = word;
-            while word != 0 {
-                f(64 * k + word.trailing_zeros() as usize);
-                word &= word - 1;
-            }
+        for (g, group) in words.chunks(GROUP_WORDS).enumerate() {
+            for_each_set_bit(group, |j| f(64 * GROUP_WORDS * g + j));
         }
     }
 }
@@ -79,9 +141,10 @@ impl Band {
     pub(crate) fn remove(&mut self, row: usize, column: usize) {
         let word = self.columns[column] & !(1u64 << (row % 64));
         self.columns[column] = word;
-        if word == 0 {
-            self.occupied[column / 64] &= !(1u64 << (column % 64));
-        }
+        // Without a branch: the column's bit stays set while its word is not zero.
+        let bit = 1u64 << (column % 64);
+        let occupied = &mut self.occupied[column / 64];
+        *occupied = (*occupied & !bit) | (u64::from(word != 0) << (column % 64));
     }
 
     /// `(column, word)` for the columns `u0 .. u1` (`u1 - u0 <= 64`) that hold a hint, left to
@@ -116,28 +179,6 @@ impl Band {
             Some((column, self.columns[column].rotate_right(turn)))
         })
     }
-
-    /// Calls `f(row, column)` for the hints of the band in `columns`, column by column (left
-    /// to right) and top to bottom within a column; `first` is the band's first row. Stops and
-    /// returns true as soon as `f` does.
-    #[inline(always)]
-    pub(crate) fn any_in(
-        &self,
-        first: usize,
-        (u0, u1): (usize, usize),
-        mut f: impl FnMut(usize, usize) -> bool,
-    ) -> bool {
-        for (column, mut word) in self.words(first, (u0, u1)) {
-            while word != 0 {
-                let k = word.trailing_zeros() as usize;
-                word &= word - 1;
-                if f(first + k, column) {
-                    return true;
-                }
-            }
-        }
-        false
-    }
 }
 
 #[cfg(test)]
@@ -157,10 +198,37 @@ mod tests {
     }
 
     #[test]
+    fn byte_mask_gathers_every_pattern() {
+        for pattern in 0u32..256 {
+            let bytes: [u8; 8] = std::array::from_fn(|j| ((pattern >> j) & 1) as u8);
+            assert_eq!(byte_mask(bytes), u64::from(pattern));
+        }
+    }
+
+    #[test]
+    fn set_bits_are_listed_in_order() {
+        // Dense words (more than four bits each), empty ones and single bits.
+        let words = [u64::MAX, 0, 1 << 63, 0x8000_0000_0000_0001, 0xF0F0, 0, 0, 5];
+        for n in 0..=words.len() {
+            let mut got = Vec::new();
+            for_each_set_bit(&words[..n], |j| got.push(j));
+            let want: Vec<usize> = (0..64 * n)
+                .filter(|&j| (words[j / 64] >> (j % 64)) & 1 == 1)
+                .collect();
+            assert_eq!(got, want, "{n} words");
+        }
+    }
+
+    #[test]
     fn row_bits_list_the_hints() {
         let (w, h) = (150, 3);
         let values = pattern(w, h);
-        let bits = RowBits::of_hints(&values, w);
+        let mut copy = vec![-1.0; w * h];
+        let bits = RowBits::copy_hints(&values, w, &mut copy);
+        for (&v, &c) in values.iter().zip(&copy) {
+            assert_eq!(c, if crate::sample::is_valid(v) { v } else { 0.0 });
+        }
+        let same = RowBits::from_fn(h, w, |p| crate::sample::is_valid(values[p]));
         for row in 0..h {
             let mut got = Vec::new();
             bits.for_each_in_row(row, |c| got.push(c));
@@ -168,6 +236,10 @@ mod tests {
                 .filter(|&c| crate::sample::is_valid(values[row * w + c]))
                 .collect();
             assert_eq!(got, want);
+            for c in 0..w {
+                assert_eq!(bits.contains(row, c), want.contains(&c));
+                assert_eq!(same.contains(row, c), want.contains(&c));
+            }
         }
     }
 
@@ -175,7 +247,7 @@ mod tests {
     fn a_sliding_band_lists_its_window_column_by_column() {
         let (w, h, r) = (70, 150, 31);
         let values = pattern(w, h);
-        let bits = RowBits::of_hints(&values, w);
+        let bits = RowBits::copy_hints(&values, w, &mut vec![0.0; w * h]);
         let mut band = Band::new(w);
         let (mut lo, mut hi) = (0, 0);
         for v in 0..h {
@@ -190,10 +262,12 @@ mod tests {
             }
             for (u0, u1) in [(0, 64), (3, 9), (19, 20), (5, 5), (0, 1), (6, 70), (60, 70)] {
                 let mut got = Vec::new();
-                band.any_in(lo, (u0, u1), |row, c| {
-                    got.push((row, c));
-                    false
-                });
+                for (c, mut word) in band.words(lo, (u0, u1)) {
+                    while word != 0 {
+                        got.push((lo + word.trailing_zeros() as usize, c));
+                        word &= word - 1;
+                    }
+                }
                 let want: Vec<(usize, usize)> = (u0..u1)
                     .flat_map(|c| (lo..hi).map(move |row| (row, c)))
                     .filter(|&(row, c)| crate::sample::is_valid(values[row * w + c]))

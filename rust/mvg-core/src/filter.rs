@@ -33,7 +33,7 @@
 
 use rayon::prelude::*;
 
-use crate::bits::{Band, RowBits, MAX_WINDOW};
+use crate::bits::{byte_mask, Band, MAX_WINDOW};
 use crate::camera::{Camera, Projector};
 use crate::dims::Exec;
 use crate::error::HintError;
@@ -140,12 +140,18 @@ impl SurfaceParams {
         )
     }
 
-    /// Weight of every offset of the window, row-major: `1 / (1 + (ox^2 + oy^2) / sigma^2)`.
-    fn weights(&self) -> Vec<f64> {
+    /// The [`OffsetTerms`] of every offset `(ox, oy)` of the window, at index
+    /// `(ox + r) * window + oy + r`, with the weight `1 / (1 + (ox^2 + oy^2) / sigma^2)`.
+    fn offset_terms(&self) -> Vec<OffsetTerms> {
         let r = (self.window / 2) as i64;
         let s2 = self.sigma * self.sigma;
         (-r..=r)
-            .flat_map(|oy| (-r..=r).map(move |ox| 1.0 / (1.0 + ((ox * ox + oy * oy) as f64) / s2)))
+            .flat_map(|ox| {
+                (-r..=r).map(move |oy| {
+                    let w = 1.0 / (1.0 + ((ox * ox + oy * oy) as f64) / s2);
+                    OffsetTerms::new(w, ox as f64, oy as f64)
+                })
+            })
             .collect()
     }
 }
@@ -225,23 +231,26 @@ struct Moments {
     sums: [f64; 10],
 }
 
+/// The terms of a surface sample that depend on its offset `(ox, oy)` and weight `w` alone:
+/// `w, w ox, w oy, (w ox) ox, (w ox) oy, (w oy) oy`, computed once per offset.
+#[derive(Debug, Clone, Copy)]
+struct OffsetTerms([f64; 6]);
+
+impl OffsetTerms {
+    fn new(w: f64, ox: f64, oy: f64) -> Self {
+        let (wx, wy) = (w * ox, w * oy);
+        Self([w, wx, wy, wx * ox, wx * oy, wy * oy])
+    }
+}
+
 impl Moments {
+    /// Adds the sample of inverse depth `z` at the offset of `terms`.
     #[inline(always)]
-    fn add(&mut self, w: f64, ox: f64, oy: f64, z: f64) {
+    fn add(&mut self, terms: &OffsetTerms, z: f64) {
         self.count += 1;
-        let (wx, wy, wz) = (w * ox, w * oy, w * z);
-        let terms = [
-            w,
-            wx,
-            wy,
-            wz,
-            wx * ox,
-            wx * oy,
-            wy * oy,
-            wx * z,
-            wy * z,
-            wz * z,
-        ];
+        let [w, wx, wy, wxx, wxy, wyy] = terms.0;
+        let wz = w * z;
+        let terms = [w, wx, wy, wz, wxx, wxy, wyy, wx * z, wy * z, wz * z];
         for (s, t) in self.sums.iter_mut().zip(terms) {
             *s += t;
         }
@@ -273,28 +282,15 @@ impl Moments {
     }
 }
 
-/// The reference view's own hints: one dense map (values that are not hints are ignored) and
-/// its bitmap.
-pub(crate) struct Reference<'a> {
-    pub(crate) values: &'a [f32],
-    pub(crate) bits: &'a RowBits,
-}
-
 /// What the clean filter needs for one sample.
 struct Clean<'m, 'a> {
     map: &'m HintMap<'a>,
-    reference: &'m [f32],
-    references: &'m RowBits,
-    /// The map's projected hints that hold their pixel, grouped by row: those of row `v` are
-    /// `winners[starts[v]..starts[v + 1]]`, in the order of the map's hits.
-    winners: Vec<Hit>,
-    starts: Vec<usize>,
     k_inv: [[f64; 3]; 3],
     /// Camera centres in reference coordinates, by view.
     centres: Vec<[f64; 3]>,
     params: FilterParams,
-    /// [`SurfaceParams::weights`] of the surface test, if it runs.
-    weights: Vec<f64>,
+    /// [`SurfaceParams::offset_terms`] of the surface test, if it runs.
+    offset_terms: Vec<OffsetTerms>,
 }
 
 /// A [`Band`] kept on the rows `v - r ..= v + r` (clipped to the map) of the row `v` being
@@ -332,102 +328,246 @@ impl Sweep {
     }
 }
 
+/// Lists the hints of `refs` in the columns `u0 .. u1` (at most 63) into `out`, column by
+/// column and top to bottom, as `(u - u0) << 6 | k` for the hint at column `u` and row
+/// `refs.lo + k`; returns how many. `out` needs room for them plus 2: each column's first two
+/// are written unconditionally (a slot past the count is overwritten or ignored), so that the
+/// loop over a column's hints rarely runs.
+#[inline]
+fn gather(refs: &Sweep, (u0, u1): (usize, usize), out: &mut [u32]) -> usize {
+    let mut count = 0;
+    for (u, mut word) in refs.band.words(refs.lo, (u0, u1)) {
+        let total = word.count_ones() as usize;
+        let column = ((u - u0) as u32) << 6;
+        for slot in &mut out[count..count + 2] {
+            *slot = column | (word.trailing_zeros() & 63);
+            word &= word.wrapping_sub(1);
+        }
+        let mut next = count + 2;
+        while word != 0 {
+            out[next] = column | word.trailing_zeros();
+            word &= word - 1;
+            next += 1;
+        }
+        count += total;
+    }
+    count
+}
+
 /// Columns `(start, end)` of the `2 r + 1` wide window around column `u` of a map `width` wide.
 #[inline]
 fn columns(u: usize, r: usize, width: usize) -> (usize, usize) {
     (u.saturating_sub(r), (u + r + 1).min(width))
 }
 
+/// Bit `j` set when `row[u0 + j]` is in `(0, below)`, for the columns `u0 .. u1` (at most
+/// 63), without branches (eight at a time where eight can be read, see [`byte_mask`]).
+#[inline(always)]
+fn below_mask(row: &[f32], (u0, u1): (usize, usize), below: f32) -> u64 {
+    let test = |d: f32| u8::from((d > 0.0) & (d < below));
+    let mut mask = 0u64;
+    let mut u = u0;
+    while u < u1 {
+        let block: Option<&[f32; 8]> = row.get(u..u + 8).and_then(|b| b.try_into().ok());
+        let bits = match block {
+            Some(block) => byte_mask(block.map(test)),
+            None => row[u..u1]
+                .iter()
+                .enumerate()
+                .fold(0u64, |m, (j, &d)| m | (u64::from(test(d)) << j)),
+        };
+        let len = (u1 - u).min(8);
+        mask |= (bits & ((1u64 << len) - 1)) << (u - u0);
+        u += 8;
+    }
+    mask
+}
+
+/// `out[u]` = the smallest hint of `row` (`> 0`; other values count as `+inf`) in the columns
+/// `u - r ..= u + r` (clipped to the row), by doubling runs in `run` and `next` (scratch of
+/// `row.len() + 2 r` values): exact, as a minimum does not round.
+fn window_minima(row: &[f32], r: usize, out: &mut [f32], run: &mut [f32], next: &mut [f32]) {
+    let window = 2 * r + 1;
+    // The row padded with r values of +inf on each side; `run[u]` = min of `span` values from u.
+    run.fill(f32::INFINITY);
+    for (o, &d) in run[r..].iter_mut().zip(row) {
+        *o = if d > 0.0 { d } else { f32::INFINITY };
+    }
+    let (mut run, mut next) = (run, next);
+    let mut span = 1;
+    while 2 * span <= window {
+        let len = run.len() - span;
+        for (o, (&a, &b)) in next[..len].iter_mut().zip(run.iter().zip(&run[span..])) {
+            *o = if b < a { b } else { a };
+        }
+        (run, next) = (&mut next[..len], &mut run[..len]);
+        span *= 2;
+    }
+    // Two runs of `span` cover the window: [u, u + span) and [u + window - span, u + window).
+    for (u, o) in out.iter_mut().enumerate() {
+        let (a, b) = (run[u], run[u + window - span]);
+        *o = if b < a { b } else { a };
+    }
+}
+
+/// [`window_minima`] of the rows `v - r ..= v + r` of the row `v` being swept, for the angle
+/// test's window: row `y` is kept in slot `y % slots` of a ring of `slots >= 2 r + 1` rows.
+struct Minima {
+    r: usize,
+    width: usize,
+    mask: usize,
+    values: Vec<f32>,
+    /// The next row to compute.
+    next_row: usize,
+    run: Vec<f32>,
+    next: Vec<f32>,
+}
+
+impl Minima {
+    fn new(width: usize, r: usize, start: usize) -> Self {
+        let slots = (2 * r + 1).next_power_of_two();
+        Self {
+            r,
+            width,
+            mask: slots - 1,
+            values: vec![0.0; slots * width],
+            next_row: start.saturating_sub(r),
+            run: vec![0.0; width + 2 * r],
+            next: vec![0.0; width + 2 * r],
+        }
+    }
+
+    /// Computes the rows `v - r ..= v + r` not yet computed (clipped to the `depth` map's rows).
+    fn advance(&mut self, v: usize, depth: &[f32]) {
+        let w = self.width;
+        let end = (v + self.r + 1).min(depth.len() / w);
+        self.next_row = self.next_row.max(v.saturating_sub(self.r));
+        while self.next_row < end {
+            let (y, slot) = (self.next_row, self.next_row & self.mask);
+            let out = &mut self.values[slot * w..(slot + 1) * w];
+            window_minima(
+                &depth[y * w..(y + 1) * w],
+                self.r,
+                out,
+                &mut self.run,
+                &mut self.next,
+            );
+            self.next_row += 1;
+        }
+    }
+
+    /// The window minimum of row `y` at column `u`.
+    #[inline]
+    fn at(&self, y: usize, u: usize) -> f32 {
+        self.values[(y & self.mask) * self.width + u]
+    }
+}
+
+/// An `f32` bound above every `dq` with `dp - dq > gap` (in f64): the f32 just above
+/// `dp - gap`, raised by two more steps to cover the rounding of both subtractions.
+#[inline]
+fn nearer_bound(dp: f64, gap: f64) -> f32 {
+    ((dp - gap) as f32).next_up().next_up()
+}
+
 impl Clean<'_, '_> {
-    /// Inserts (or removes) the reference hints of row `y` into `band`, and the projected
-    /// hints too when `all`.
-    fn band_row(&self, band: &mut Band, y: usize, insert: bool, all: bool) {
-        let w = self.map.width;
-        let mut put = |c: usize| {
+    /// Inserts (or removes) the reference hints of row `y` into `band`.
+    fn band_row(&self, band: &mut Band, y: usize, insert: bool) {
+        let put = |c: usize| {
             if insert {
                 band.insert(y, c)
             } else {
                 band.remove(y, c)
             }
         };
-        self.references.for_each_in_row(y, &mut put);
-        if all {
-            for hit in &self.winners[self.starts[y]..self.starts[y + 1]] {
-                put(hit.target as usize - y * w);
-            }
-        }
+        self.map.references.for_each_in_row(y, put);
     }
 
-    /// The angle test on hint `hit` at (row `vp`, column `up`), with `near` holding all hints
-    /// of the window's rows (see the module docs).
-    fn occluded(&self, hit: &Hit, up: usize, vp: usize, near: &Sweep) -> bool {
+    /// The angle test on the projected hint `hit` (see the module docs). Every hint of the
+    /// window is visited, reference or projected: `q` holds one when `depth[q] > 0`, and the
+    /// outcome does not depend on the order of the visits.
+    fn occluded(&self, hit: &Hit, minima: &Minima) -> bool {
         let map = self.map;
-        let w = map.width;
+        let (w, h) = (map.width, map.height);
+        let (up, vp) = (hit.col as usize, hit.row as usize);
         let dp = f64::from(hit.z);
         let gap = self
             .params
             .min_depth_gap
             .max(self.params.relative_depth_gap * dp);
-        let centre = self.centres[hit.view as usize];
+        let r = self.params.window / 2;
+        let (u0, u1) = columns(up, r, w);
         let mut direction_p = None;
-        near.band.any_in(near.lo, columns(up, near.r, w), |vq, uq| {
-            let q = vq * w + uq;
-            let dq = f64::from(map.depth[q]);
-            // Rarely true (a nearer neighbour), so well predicted; p itself never passes.
-            if !(dp - dq > gap) {
-                return false;
+        let below = nearer_bound(dp, gap);
+        let rows = vp.saturating_sub(r)..(vp + r + 1).min(h);
+        // Rarely true (a nearer neighbour in the window), so well predicted.
+        let nearer = |vq: usize| minima.at(vq, up) < below;
+        if !rows.clone().fold(false, |any, vq| any | nearer(vq)) {
+            return false;
+        }
+        for vq in rows {
+            if !nearer(vq) {
+                continue;
             }
-            let a = *direction_p.get_or_insert_with(|| {
-                let pp = back_project(
-                    &self.k_inv,
-                    up as f64 + f64::from(hit.dx),
-                    vp as f64 + f64::from(hit.dy),
-                    dp,
-                );
-                [pp[0] - centre[0], pp[1] - centre[1], pp[2] - centre[2]]
-            });
-            let (xq, yq) = map.position(q);
-            let qq = back_project(&self.k_inv, xq, yq, dq);
-            let b = [qq[0] - centre[0], qq[1] - centre[1], qq[2] - centre[2]];
-            order_disagrees(up as i64 - uq as i64, vp as i64 - vq as i64, a, b)
-        })
-    }
+            let row = &map.depth[vq * w..(vq + 1) * w];
+            let mut candidates = below_mask(row, (u0, u1), below);
+            while candidates != 0 {
+                let uq = u0 + candidates.trailing_zeros() as usize;
+                candidates &= candidates - 1;
+                let dq = f64::from(row[uq]);
+                // p itself never passes.
+                if !(dp - dq > gap) {
+                    continue;
+                }
 
-    /// The surface test on hint `hit` at (row `vp`, column `up`), with `refs` holding the
-    /// reference hints of the window's rows (see the module docs). Samples are summed column
-    /// by column, top to bottom, as in the numpy reference.
-    fn off_surface(
-        &self,
-        hit: &Hit,
-        up: usize,
-        vp: usize,
-        s: &SurfaceParams,
-        refs: &Sweep,
-    ) -> bool {
-        let w = self.map.width;
-        let (zp, dp) = (hit.z, f64::from(hit.z));
-        let r = refs.r;
-        // Bit k of a band word is row refs.lo + k, at offset k + top - r from p.
-        let top = refs.lo + r - vp;
-        let mut seen = false;
-        let mut m = Moments::default();
-        for (uq, mut word) in refs.band.words(refs.lo, columns(up, r, w)) {
-            seen = true;
-            let ox = (uq as i64 - up as i64) as f64;
-            // The weights are symmetric: column ox + r of the table is its row ox + r.
-            let weights = &self.weights[(uq + r - up) * s.window..];
-            while word != 0 {
-                let k = word.trailing_zeros() as usize;
-                word &= word - 1;
-                let zq = self.reference[(refs.lo + k) * w + uq];
-                if (dp - f64::from(zq)).abs() <= s.gate * f64::from(zp.max(zq)) {
-                    let oy = ((k + top) as i64 - r as i64) as f64;
-                    m.add(weights[k + top], ox, oy, 1.0 / f64::from(zq));
+                let centre = self.centres[hit.view as usize];
+                let a = *direction_p.get_or_insert_with(|| {
+                    let pp = back_project(
+                        &self.k_inv,
+                        up as f64 + f64::from(hit.dx),
+                        vp as f64 + f64::from(hit.dy),
+                        dp,
+                    );
+                    [pp[0] - centre[0], pp[1] - centre[1], pp[2] - centre[2]]
+                });
+                let (xq, yq) = map.position(vq, uq);
+                let qq = back_project(&self.k_inv, xq, yq, dq);
+                let b = [qq[0] - centre[0], qq[1] - centre[1], qq[2] - centre[2]];
+                if order_disagrees(up as i64 - uq as i64, vp as i64 - vq as i64, a, b) {
+                    return true;
                 }
             }
         }
-        if !seen {
+        false
+    }
+
+    /// The surface test on the projected hint `hit`, with `refs` holding the reference hints
+    /// of the window's rows (see the module docs); `scratch` holds at least
+    /// [`gather`]'s entries. Samples are summed column by column, top to bottom, as in the
+    /// numpy reference.
+    fn off_surface(&self, hit: &Hit, s: &SurfaceParams, refs: &Sweep, scratch: &mut [u32]) -> bool {
+        let w = self.map.width;
+        let (up, vp) = (hit.col as usize, hit.row as usize);
+        let (zp, dp) = (hit.z, f64::from(hit.z));
+        let r = refs.r;
+        let (u0, u1) = columns(up, r, w);
+        let count = gather(refs, (u0, u1), scratch);
+        if count == 0 {
             return false;
+        }
+        // Bit k of a band word is row refs.lo + k, at offset k + top - r from p.
+        let top = refs.lo + r - vp;
+        let mut m = Moments::default();
+        for &entry in &scratch[..count] {
+            let (uq, k) = (u0 + (entry >> 6) as usize, (entry & 63) as usize);
+            let zq = self.map.depth[(refs.lo + k) * w + uq];
+            // `zp.max(zq)` (both are finite).
+            let far = if zq > zp { zq } else { zp };
+            if (dp - f64::from(zq)).abs() <= s.gate * f64::from(far) {
+                // Offset (uq - up, k + top - r).
+                let terms = &self.offset_terms[(uq + r - up) * s.window + k + top];
+                m.add(terms, 1.0 / f64::from(zq));
+            }
         }
         if m.count == 0 {
             return true;
@@ -440,23 +580,25 @@ impl Clean<'_, '_> {
     /// Pixels removed among the hints of rows `rows`, row by row.
     fn sweep(&self, rows: std::ops::Range<usize>) -> Vec<u32> {
         let (w, h) = (self.map.width, self.map.height);
-        let mut near = Sweep::new(w, self.params.window / 2, rows.start);
         let surface = self.params.surface;
         let mut refs = Sweep::new(w, surface.map_or(0, |s| s.window / 2), rows.start);
         let mut removed = Vec::new();
+        let side = surface.map_or(0, |s| s.window);
+        let mut scratch = vec![0u32; side * side + 2];
+        let mut minima = Minima::new(w, self.params.window / 2, rows.start);
         for v in rows {
-            near.advance(v, h, |band, y, insert| self.band_row(band, y, insert, true));
             if surface.is_some() {
-                refs.advance(v, h, |band, y, insert| {
-                    self.band_row(band, y, insert, false)
-                });
+                refs.advance(v, h, |band, y, insert| self.band_row(band, y, insert));
             }
-            for hit in &self.winners[self.starts[v]..self.starts[v + 1]] {
-                let u = hit.target as usize - v * w;
-                if self.occluded(hit, u, v, &near)
-                    || surface.is_some_and(|s| self.off_surface(hit, u, v, &s, &refs))
+            let winners = self.map.row_winners(v);
+            if !winners.is_empty() {
+                minima.advance(v, self.map.depth);
+            }
+            for hit in winners {
+                if self.occluded(hit, &minima)
+                    || surface.is_some_and(|s| self.off_surface(hit, &s, &refs, &mut scratch))
                 {
-                    removed.push(hit.target);
+                    removed.push(hit.pixel(w) as u32);
                 }
             }
         }
@@ -464,65 +606,30 @@ impl Clean<'_, '_> {
     }
 }
 
-/// The winners of `map` grouped by row (a stable counting sort): `(hits, starts)` with the
-/// hits of row `v` at `hits[starts[v]..starts[v + 1]]`.
-fn winners_by_row(map: &HintMap<'_>) -> (Vec<Hit>, Vec<usize>) {
-    let mut starts = vec![0usize; map.height + 1];
-    for hit in map.winners() {
-        starts[hit.target as usize / map.width + 1] += 1;
-    }
-    for v in 0..map.height {
-        starts[v + 1] += starts[v];
-    }
-    let mut next = starts.clone();
-    let mut hits = vec![
-        Hit {
-            target: 0,
-            z: 0.0,
-            dx: 0.0,
-            dy: 0.0,
-            view: 0,
-        };
-        starts[map.height]
-    ];
-    for hit in map.winners() {
-        let v = hit.target as usize / map.width;
-        hits[next[v]] = *hit;
-        next[v] += 1;
-    }
-    (hits, starts)
-}
-
-/// Rows per task of the parallel sweep: each task first fills its bands, so tasks should be
+/// Rows per task of the parallel sweep: each task first fills its band, so tasks should be
 /// much taller than the windows.
 const SWEEP_ROWS: usize = 64;
 
-/// Pixels of `map` that the clean filter removes (see the module docs), in row-major order.
-/// `reference` holds the reference view's own hints (`height * width` values).
+/// Pixels of `map` that the clean filter removes (see the module docs), row by row. The
+/// reference's own hints are the map's `references`, with their depths in `map.depth`.
 pub(crate) fn filter_clean(
     map: &HintMap<'_>,
-    reference: Reference<'_>,
     cams: &[Camera],
     f: &FilterParams,
     exec: Exec,
 ) -> Vec<u32> {
-    let (winners, starts) = winners_by_row(map);
     let clean = Clean {
         map,
-        reference: reference.values,
-        references: reference.bits,
-        winners,
-        starts,
         k_inv: rows3(&cams[0].k_inv),
         centres: cams
             .iter()
             .map(|c| Projector::new(&cams[0], c).centre)
             .collect(),
         params: *f,
-        weights: f
+        offset_terms: f
             .surface
             .as_ref()
-            .map_or(Vec::new(), SurfaceParams::weights),
+            .map_or(Vec::new(), SurfaceParams::offset_terms),
     };
     match exec {
         Exec::Serial => clean.sweep(0..map.height),
@@ -649,14 +756,57 @@ mod tests {
     fn moments(samples: &[(f64, f64, f64)], sigma: f64) -> Moments {
         let mut m = Moments::default();
         for &(ox, oy, z) in samples {
-            m.add(
-                1.0 / (1.0 + (ox * ox + oy * oy) / (sigma * sigma)),
-                ox,
-                oy,
-                z,
-            );
+            let w = 1.0 / (1.0 + (ox * ox + oy * oy) / (sigma * sigma));
+            m.add(&OffsetTerms::new(w, ox, oy), z);
         }
         m
+    }
+
+    #[test]
+    fn window_minima_are_the_brute_force_minima() {
+        let row: Vec<f32> = (0..70)
+            .map(|i| match (i * 37) % 11 {
+                0 => 3.5,
+                1 => 0.25 * i as f32,
+                2 => f32::MAX,
+                _ => 0.0,
+            })
+            .collect();
+        for r in [0, 1, 3, 7, 20, 31] {
+            let mut out = vec![0.0; row.len()];
+            let mut run = vec![0.0; row.len() + 2 * r];
+            let mut next = run.clone();
+            window_minima(&row, r, &mut out, &mut run, &mut next);
+            for (u, &got) in out.iter().enumerate() {
+                let (u0, u1) = columns(u, r, row.len());
+                let want = row[u0..u1]
+                    .iter()
+                    .filter(|&&d| d > 0.0)
+                    .fold(f32::INFINITY, |m, &d| m.min(d));
+                assert_eq!(got, want, "r {r}, column {u}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_nearer_bound_keeps_every_nearer_depth() {
+        // Every f32 depth just around the bound, for gaps that are and are not representable.
+        for &(dp, gap) in &[
+            (1.0f64, 0.02f64),
+            (7.3, 0.146),
+            (1e-3, 0.0),
+            (5e5, 3.0),
+            (2.0, 2.5),
+        ] {
+            let bound = nearer_bound(dp, gap);
+            let mut dq = ((dp - gap) as f32).next_down().next_down();
+            for _ in 0..8 {
+                if dq > 0.0 && dp - f64::from(dq) > gap {
+                    assert!(dq < bound, "dp {dp}, gap {gap}, dq {dq}, bound {bound}");
+                }
+                dq = dq.next_up();
+            }
+        }
     }
 
     #[test]

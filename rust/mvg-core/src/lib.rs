@@ -15,7 +15,7 @@ pub mod camera;
 pub mod dims;
 pub mod error;
 pub mod filter;
-pub mod map;
+pub(crate) mod map;
 pub mod rng;
 pub mod sample;
 pub mod standalone;

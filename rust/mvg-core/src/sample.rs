@@ -5,6 +5,7 @@
 //! one sub-stream per purpose and the pixel index as counter, so results do not depend on
 //! threads or on the other views.
 
+use crate::bits::{byte_mask, for_each_set_bit, GROUP_WORDS};
 use crate::dims::{for_each_chunk, Dims, Exec};
 use crate::error::{check_len, HintError};
 use crate::rng::{derive_seed, normal, uniform};
@@ -48,38 +49,51 @@ pub fn is_valid(d: f32) -> bool {
     d > 0.0 && d.is_finite()
 }
 
-/// Bit `j` set when `values[j]` is a hint (at most 32 values), computed without branches.
-#[inline]
-pub(crate) fn valid_mask(values: &[f32]) -> u32 {
-    values.iter().enumerate().fold(0u32, |mask, (j, &d)| {
-        mask | (u32::from((d > 0.0) & (d <= f32::MAX)) << j)
-    })
+/// Whether `d` is a hint, from its bits: a positive sign with bits above `+0.0` and below
+/// `+inf` is exactly a finite `d > 0` (the form the compiler vectorises).
+#[inline(always)]
+fn is_hint_bits(d: f32) -> bool {
+    let bits = d.to_bits() as i32;
+    (bits > 0) & (bits < 0x7f80_0000)
 }
 
-/// Calls `f(index, value)` for every hint of `values`, in increasing index order. Works on
-/// blocks of 16 values so that the empty blocks of a sparse map cost a few instructions.
+/// Bit `j` set when `block[j]` is a hint (see [`byte_mask`]).
+#[inline(always)]
+fn valid_mask64(block: &[f32; 64]) -> u64 {
+    let bytes: [u8; 64] = std::array::from_fn(|j| u8::from(is_hint_bits(block[j])));
+    bytes
+        .chunks_exact(8)
+        .enumerate()
+        .fold(0u64, |mask, (k, eight)| {
+            let mut word = [0u8; 8];
+            word.copy_from_slice(eight);
+            mask | (byte_mask(word) << (8 * k))
+        })
+}
+
+/// Bit `j` set when `values[j]` is a hint (at most 64 values), computed without branches.
+#[inline]
+pub(crate) fn valid_mask(values: &[f32]) -> u64 {
+    match values.try_into() {
+        Ok(block) => valid_mask64(block),
+        Err(_) => values.iter().enumerate().fold(0u64, |mask, (j, &d)| {
+            mask | (u64::from(is_hint_bits(d)) << j)
+        }),
+    }
+}
+
+/// Calls `f(index, value)` for every hint of `values`, in increasing index order, without a
+/// data-dependent branch per block (see [`for_each_set_bit`]).
 #[inline]
 pub(crate) fn for_each_valid(values: &[f32], mut f: impl FnMut(usize, f32)) {
-    const BLOCK: usize = 16;
-    let mut chunks = values.chunks_exact(BLOCK);
-    let mut base = 0;
-    for chunk in &mut chunks {
-        // Most blocks of a sparse map are all +0.0: one OR over their bits skips them.
-        if chunk.iter().fold(0u32, |bits, d| bits | d.to_bits()) != 0 {
-            let mut mask = valid_mask(chunk);
-            while mask != 0 {
-                let j = mask.trailing_zeros() as usize;
-                f(base + j, chunk[j]);
-                mask &= mask - 1;
-            }
+    const GROUP: usize = 64 * GROUP_WORDS;
+    let mut masks = [0u64; GROUP_WORDS];
+    for (g, group) in values.chunks(GROUP).enumerate() {
+        let words = group.len().div_ceil(64);
+        for (mask, word_values) in masks.iter_mut().zip(group.chunks(64)) {
+            *mask = valid_mask(word_values);
         }
-        base += BLOCK;
-    }
-    let mut mask = valid_mask(chunks.remainder());
-    while mask != 0 {
-        let j = mask.trailing_zeros() as usize;
-        f(base + j, values[base + j]);
-        mask &= mask - 1;
+        for_each_set_bit(&masks[..words], |j| f(g * GROUP + j, group[j]));
     }
 }
 
@@ -228,4 +242,49 @@ pub fn sample_hints(
         sample_view(&depth[i * n..(i + 1) * n], view_out, params, key, dims);
     });
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn for_each_valid_visits_exactly_the_hints_in_order() {
+        let specials = [
+            0.0,
+            -0.0,
+            1.5,
+            f32::NAN,
+            -f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MAX,
+            f32::MIN_POSITIVE,
+            1e-45,
+            -2.0,
+        ];
+        // Lengths around the word and group sizes, sparse and dense.
+        for len in [0, 1, 7, 63, 64, 65, 511, 512, 513, 1100] {
+            for step in [1, 3, 17] {
+                let values: Vec<f32> = (0..len)
+                    .map(|i| {
+                        if i % step == 0 {
+                            specials[(i * 7 / step) % specials.len()]
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect();
+                let mut got = Vec::new();
+                for_each_valid(&values, |i, d| got.push((i, d.to_bits())));
+                let want: Vec<(usize, u32)> = values
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, &d)| is_valid(d))
+                    .map(|(i, d)| (i, d.to_bits()))
+                    .collect();
+                assert_eq!(got, want, "len {len}, step {step}");
+            }
+        }
+    }
 }

@@ -11,8 +11,8 @@ use crate::bits::RowBits;
 use crate::camera::{cameras_from_slices, intrinsics_from_slice, Camera};
 use crate::dims::{for_each_pair, Dims, Exec};
 use crate::error::{check_len, HintError};
-use crate::filter::{filter_clean, filter_reference, FilterParams, Reference};
-use crate::map::{HintMap, Hit, NONE, REF};
+use crate::filter::{filter_clean, filter_reference, FilterParams};
+use crate::map::{HintMap, Hit};
 use crate::sample::is_valid;
 
 /// An aggregated map stack `[batch, height, width]` and, for clean mode, its source map.
@@ -31,26 +31,23 @@ fn map_from_sources<'a>(
     sample: usize,
     out: &'a mut [f32],
 ) -> Result<HintMap<'a>, HintError> {
-    let mut tags = vec![NONE; depth.len()];
-    let mut hits = Vec::new();
+    let mut winners = Vec::new();
     for (p, ((&d, &s), o)) in depth.iter().zip(source).zip(out.iter_mut()).enumerate() {
         *o = 0.0;
         if !is_valid(d) {
             continue;
         }
         *o = d;
-        tags[p] = match s {
-            0 => REF,
-            s if s >= 1 && (s as usize) < views => {
-                hits.push(Hit {
-                    target: p as u32,
-                    z: d,
-                    dx: 0.0,
-                    dy: 0.0,
-                    view: s as u16,
-                });
-                (hits.len() - 1) as u32
-            }
+        match s {
+            0 => {}
+            s if s >= 1 && (s as usize) < views => winners.push(Hit {
+                row: (p / dims.width) as u32,
+                col: (p % dims.width) as u32,
+                z: d,
+                dx: 0.0,
+                dy: 0.0,
+                view: s as u16,
+            }),
             s => {
                 return Err(HintError::Value {
                     arg: "source",
@@ -62,15 +59,18 @@ fn map_from_sources<'a>(
                     ),
                 })
             }
-        };
+        }
     }
-    Ok(HintMap {
-        height: dims.height,
-        width: dims.width,
-        depth: out,
-        tags,
-        hits,
-    })
+    let references = RowBits::from_fn(dims.height, dims.width, |p| {
+        source[p] == 0 && is_valid(depth[p])
+    });
+    Ok(HintMap::new(
+        dims.height,
+        dims.width,
+        out,
+        references,
+        &winners,
+    ))
 }
 
 /// Filters aggregated maps `depth` (`[batch, height, width]`); `dims.views` is the number of
@@ -179,37 +179,12 @@ pub fn filter_hints(
                     }
                 }
                 _ => {
-                    let mut tags = vec![NONE; n];
-                    for ((o, t), &v) in out_depth.iter_mut().zip(tags.iter_mut()).zip(d) {
-                        *o = if is_valid(v) { v } else { 0.0 };
-                        if is_valid(v) {
-                            *t = REF;
-                        }
-                    }
-                    HintMap {
-                        height: dims.height,
-                        width: dims.width,
-                        depth: out_depth,
-                        tags,
-                        hits: Vec::new(),
-                    }
+                    let references = RowBits::copy_hints(d, dims.width, out_depth);
+                    HintMap::new(dims.height, dims.width, out_depth, references, &[])
                 }
             };
             let removed = match mode {
-                Mode::Clean => {
-                    let reference: Vec<f32> = map
-                        .tags
-                        .iter()
-                        .zip(map.depth.iter())
-                        .map(|(&t, &d)| if t == REF { d } else { 0.0 })
-                        .collect();
-                    let bits = RowBits::of_hints(&reference, dims.width);
-                    let reference = Reference {
-                        values: &reference,
-                        bits: &bits,
-                    };
-                    filter_clean(&map, reference, sample_cams, params, exec)
-                }
+                Mode::Clean => filter_clean(&map, sample_cams, params, exec),
                 Mode::Reference => filter_reference(map.depth, &sample_cams[0], dims.width, params),
             };
             map.remove(&removed);
