@@ -24,12 +24,13 @@ from runner import Row, configure_logging, evaluate, experiment_parser, hololens
 from runner import synth_row, synth_test, train
 
 MODEL = "cas_mvsnet"
+#: In the order they are trained (the most informative comparisons first).
 ROWS = {
-    "s1": ("--stages", "1"),
-    "s2": ("--stages", "2"),
-    "s3": ("--stages", "3"),
     "all": ("--stages", "all"),
+    "s1": ("--stages", "1"),
+    "s3": ("--stages", "3"),
     "all-nearest": ("--stages", "all", "--downsample", "nearest"),
+    "s2": ("--stages", "2"),
 }
 TESTS = ("synth-test", "hololens-test")
 

@@ -14,7 +14,7 @@ use rayon::prelude::*;
 
 use crate::bits::RowBits;
 use crate::camera::{cameras_from_slices, round_pixel, round_pixel_parts, Camera, Projector};
-use crate::dims::{for_each_pair, Dims, Exec};
+use crate::dims::{for_each_pair_with, Dims, Exec};
 use crate::error::{check_len, HintError};
 use crate::filter::{filter_clean, filter_reference, FilterParams};
 use crate::map::{HintMap, Hit};
@@ -105,6 +105,14 @@ fn offer(references: &RowBits, width: usize, depth: &mut [f32], takers: &mut Vec
     }
 }
 
+/// Buffers that one worker reuses across the samples it aggregates (their contents never
+/// outlive a sample): fewer allocations, and no fresh pages to fault in for each sample.
+#[derive(Default)]
+struct Scratch {
+    hits: Vec<Hit>,
+    takers: Vec<Hit>,
+}
+
 /// Clean aggregation of one sample into `depth` (one map), returning the map.
 ///
 /// Hits are offered view by view in row-major source order and only a strictly nearer one
@@ -118,42 +126,48 @@ fn aggregate_clean<'a>(
     dims: Dims,
     exec: Exec,
     depth: &'a mut [f32],
+    scratch: &mut Scratch,
 ) -> HintMap<'a> {
     let (n, w) = (dims.pixels(), dims.width);
-    let references = RowBits::copy_hints(&hints[..n], w, depth);
-    let mut takers: Vec<Hit> = Vec::new();
+    let Scratch { hits, takers } = scratch;
+    hits.clear();
+    takers.clear();
     let source = |v: usize| &hints[v * n..(v + 1) * n];
+    let project = |v: usize, out: &mut Vec<Hit>| {
+        let proj = Projector::new(&cams[0], &cams[v]);
+        project_view(source(v), &proj, dims, v as u16, |hit| out.push(hit));
+    };
+    // Every view's hits are listed before the reference's hints are copied into `depth` and
+    // the hits offered: the offers' loads of `depth` then find it in the cache instead of
+    // behind the source views streamed since, and are independent of each other.
     match exec {
         Exec::Serial => {
-            // A view's hits are listed before they are offered: the offers' loads of `depth`
-            // are then independent of each other and overlap.
-            let mut hits = Vec::new();
             for v in 1..dims.views {
-                let proj = Projector::new(&cams[0], &cams[v]);
-                hits.clear();
-                project_view(source(v), &proj, dims, v as u16, |hit| hits.push(hit));
-                for &hit in &hits {
-                    offer(&references, w, depth, &mut takers, hit);
-                }
+                project(v, hits);
             }
         }
         Exec::Parallel => {
             let per_view: Vec<Vec<Hit>> = (1..dims.views)
                 .into_par_iter()
                 .map(|v| {
-                    let proj = Projector::new(&cams[0], &cams[v]);
                     let mut out = Vec::new();
-                    project_view(source(v), &proj, dims, v as u16, |hit| out.push(hit));
+                    project(v, &mut out);
                     out
                 })
                 .collect();
-            for hit in per_view.into_iter().flatten() {
-                offer(&references, w, depth, &mut takers, hit);
+            for view_hits in per_view {
+                hits.extend_from_slice(&view_hits);
             }
         }
     }
+    let references = RowBits::copy_hints(&hints[..n], w, depth);
+    // At most one taker per hit.
+    takers.reserve(hits.len());
+    for &hit in hits.iter() {
+        offer(&references, w, depth, takers, hit);
+    }
     takers.retain(|hit| depth[hit.pixel(w)] == hit.z);
-    HintMap::new(dims.height, w, depth, references, &takers)
+    HintMap::new(dims.height, w, depth, references, takers)
 }
 
 /// Pixel index the authors' code computes: round half to even, cast to int64 the way x86 does
@@ -269,11 +283,14 @@ pub fn aggregate_hints(
         dims.batch,
         dims.views,
     )?;
-    let per_sample = |b: usize, depth: &mut [f32], source: Option<&mut [i32]>| {
+    let per_sample = |scratch: &mut Scratch,
+                      b: usize,
+                      depth: &mut [f32],
+                      source: Option<&mut [i32]>| {
         let sample_hints = &hints[b * dims.views * n..(b + 1) * dims.views * n];
         let sample_cams = &cams[b * dims.views..(b + 1) * dims.views];
         let mut map = match params.mode {
-            Mode::Clean => aggregate_clean(sample_hints, sample_cams, dims, exec, depth),
+            Mode::Clean => aggregate_clean(sample_hints, sample_cams, dims, exec, depth, scratch),
             Mode::Reference => aggregate_reference(sample_hints, sample_cams, dims, depth),
         };
         if let Some(f) = &params.filter {
@@ -287,6 +304,6 @@ pub fn aggregate_hints(
             map.write_sources(source);
         }
     };
-    for_each_pair(exec, out.depth, out.source, n, per_sample);
+    for_each_pair_with(exec, out.depth, out.source, n, Scratch::default, per_sample);
     Ok(())
 }

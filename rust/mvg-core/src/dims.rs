@@ -115,6 +115,25 @@ pub(crate) fn for_each_pair<T, U, F>(
     U: Send,
     F: Fn(usize, &mut [T], Option<&mut [U]>) + Sync + Send,
 {
+    for_each_pair_with(exec, a, b, chunk, || (), |_, i, x, y| f(i, x, y));
+}
+
+/// [`for_each_pair`] with a scratch value `S` per worker: `init()` makes one for the serial
+/// loop, or one per rayon worker task, and `f(scratch, index, a_chunk, b_chunk)` may reuse its
+/// buffers from one chunk to the next (it must not let them change a result).
+pub(crate) fn for_each_pair_with<T, U, S, I, F>(
+    exec: Exec,
+    a: &mut [T],
+    b: Option<&mut [U]>,
+    chunk: usize,
+    init: I,
+    f: F,
+) where
+    T: Send,
+    U: Send,
+    I: Fn() -> S + Sync + Send,
+    F: Fn(&mut S, usize, &mut [T], Option<&mut [U]>) + Sync + Send,
+{
     use rayon::prelude::*;
     if chunk == 0 {
         return;
@@ -128,7 +147,13 @@ pub(crate) fn for_each_pair<T, U, F>(
     type Job<'x, T, U> = (usize, (&'x mut [T], Option<&'x mut [U]>));
     let jobs: Vec<Job<'_, T, U>> = a.chunks_mut(chunk).zip(b_chunks).enumerate().collect();
     match exec {
-        Exec::Serial => jobs.into_iter().for_each(|(i, (x, y))| f(i, x, y)),
-        Exec::Parallel => jobs.into_par_iter().for_each(|(i, (x, y))| f(i, x, y)),
+        Exec::Serial => {
+            let mut scratch = init();
+            jobs.into_iter()
+                .for_each(|(i, (x, y))| f(&mut scratch, i, x, y))
+        }
+        Exec::Parallel => jobs
+            .into_par_iter()
+            .for_each_init(init, |scratch, (i, (x, y))| f(scratch, i, x, y)),
     }
 }

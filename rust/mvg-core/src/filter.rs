@@ -294,9 +294,15 @@ struct Clean<'m, 'a> {
 }
 
 /// A [`Band`] kept on the rows `v - r ..= v + r` (clipped to the map) of the row `v` being
-/// swept; `lo .. hi` are the rows it holds.
+/// swept; `lo .. hi` are the rows it holds. `samples` holds, for the reference hint at (row `y`,
+/// column `u`) of a row in the band, its depth `d` and inverse depth `1 / d` in f64, at index
+/// `(y & mask) * width + u` (a ring of at least `2 r + 1` rows; other entries are stale), so
+/// that the surface test divides once per reference hint, not once per visit.
 struct Sweep {
     band: Band,
+    samples: Vec<[f64; 2]>,
+    mask: usize,
+    width: usize,
     r: usize,
     lo: usize,
     hi: usize,
@@ -305,26 +311,46 @@ struct Sweep {
 impl Sweep {
     fn new(width: usize, r: usize, start: usize) -> Self {
         let lo = start.saturating_sub(r);
+        let slots = (2 * r + 1).next_power_of_two();
         Self {
             band: Band::new(width),
+            samples: vec![[0.0; 2]; slots * width],
+            mask: slots - 1,
+            width,
             r,
             lo,
             hi: lo,
         }
     }
 
-    /// Moves the band to row `v` of a map of `height` rows; `row(band, y, insert)` inserts or
-    /// removes the hints of row `y`.
-    fn advance(&mut self, v: usize, height: usize, mut row: impl FnMut(&mut Band, usize, bool)) {
+    /// Moves the band to row `v` of a map of `height` rows; `row(band, samples, y, insert)`
+    /// inserts or removes the hints of row `y`, and on insertion writes their [`Sweep`]
+    /// samples into `samples` (the ring's row of `y`).
+    fn advance(
+        &mut self,
+        v: usize,
+        height: usize,
+        mut row: impl FnMut(&mut Band, &mut [[f64; 2]], usize, bool),
+    ) {
         let (lo, hi) = (v.saturating_sub(self.r), (v + self.r + 1).min(height));
+        let w = self.width;
         while self.hi < hi {
-            row(&mut self.band, self.hi, true);
+            let slot = self.hi & self.mask;
+            let samples = &mut self.samples[slot * w..(slot + 1) * w];
+            row(&mut self.band, samples, self.hi, true);
             self.hi += 1;
         }
         while self.lo < lo {
-            row(&mut self.band, self.lo, false);
+            row(&mut self.band, &mut [], self.lo, false);
             self.lo += 1;
         }
+    }
+
+    /// The [`Sweep`] sample `[d, 1 / d]` of the reference hint at (row `y`, column `u`), a row
+    /// of the band.
+    #[inline(always)]
+    fn sample(&self, y: usize, u: usize) -> [f64; 2] {
+        self.samples[(y & self.mask) * self.width + u]
     }
 }
 
@@ -389,8 +415,10 @@ fn below_mask(row: &[f32], (u0, u1): (usize, usize), below: f32) -> u64 {
 fn window_minima(row: &[f32], r: usize, out: &mut [f32], run: &mut [f32], next: &mut [f32]) {
     let window = 2 * r + 1;
     // The row padded with r values of +inf on each side; `run[u]` = min of `span` values from u.
-    run.fill(f32::INFINITY);
-    for (o, &d) in run[r..].iter_mut().zip(row) {
+    let (pad, rest) = run.split_at_mut(r);
+    pad.fill(f32::INFINITY);
+    rest[row.len()..].fill(f32::INFINITY);
+    for (o, &d) in rest.iter_mut().zip(row) {
         *o = if d > 0.0 { d } else { f32::INFINITY };
     }
     let (mut run, mut next) = (run, next);
@@ -471,16 +499,21 @@ fn nearer_bound(dp: f64, gap: f64) -> f32 {
 }
 
 impl Clean<'_, '_> {
-    /// Inserts (or removes) the reference hints of row `y` into `band`.
-    fn band_row(&self, band: &mut Band, y: usize, insert: bool) {
-        let put = |c: usize| {
-            if insert {
-                band.insert(y, c)
-            } else {
-                band.remove(y, c)
-            }
-        };
-        self.map.references.for_each_in_row(y, put);
+    /// Inserts (or removes) the reference hints of row `y` into `band`; on insertion writes
+    /// each one's `[d, 1 / d]` (f64) to `samples[column]` (see [`Sweep`]).
+    fn band_row(&self, band: &mut Band, samples: &mut [[f64; 2]], y: usize, insert: bool) {
+        let depth = &self.map.depth[y * self.map.width..(y + 1) * self.map.width];
+        if insert {
+            self.map.references.for_each_in_row(y, |c| {
+                band.insert(y, c);
+                let d = f64::from(depth[c]);
+                samples[c] = [d, 1.0 / d];
+            });
+        } else {
+            self.map
+                .references
+                .for_each_in_row(y, |c| band.remove(y, c));
+        }
     }
 
     /// The angle test on the projected hint `hit` (see the module docs). Every hint of the
@@ -548,7 +581,7 @@ impl Clean<'_, '_> {
     fn off_surface(&self, hit: &Hit, s: &SurfaceParams, refs: &Sweep, scratch: &mut [u32]) -> bool {
         let w = self.map.width;
         let (up, vp) = (hit.col as usize, hit.row as usize);
-        let (zp, dp) = (hit.z, f64::from(hit.z));
+        let dp = f64::from(hit.z);
         let r = refs.r;
         let (u0, u1) = columns(up, r, w);
         let count = gather(refs, (u0, u1), scratch);
@@ -560,13 +593,15 @@ impl Clean<'_, '_> {
         let mut m = Moments::default();
         for &entry in &scratch[..count] {
             let (uq, k) = (u0 + (entry >> 6) as usize, (entry & 63) as usize);
-            let zq = self.map.depth[(refs.lo + k) * w + uq];
-            // `zp.max(zq)` (both are finite).
-            let far = if zq > zp { zq } else { zp };
-            if (dp - f64::from(zq)).abs() <= s.gate * f64::from(far) {
+            // The f64 depth and inverse depth of the reference hint (see [`Sweep`]).
+            let [zq, inverse] = refs.sample(refs.lo + k, uq);
+            // `max(d_p, d_q)`: both are finite, and f64::from(f32) is exact and monotonic,
+            // so this is the f64 of the f32 maximum.
+            let far = if zq > dp { zq } else { dp };
+            if (dp - zq).abs() <= s.gate * far {
                 // Offset (uq - up, k + top - r).
                 let terms = &self.offset_terms[(uq + r - up) * s.window + k + top];
-                m.add(terms, 1.0 / f64::from(zq));
+                m.add(terms, inverse);
             }
         }
         if m.count == 0 {
@@ -588,7 +623,9 @@ impl Clean<'_, '_> {
         let mut minima = Minima::new(w, self.params.window / 2, rows.start);
         for v in rows {
             if surface.is_some() {
-                refs.advance(v, h, |band, y, insert| self.band_row(band, y, insert));
+                refs.advance(v, h, |band, samples, y, insert| {
+                    self.band_row(band, samples, y, insert)
+                });
             }
             let winners = self.map.row_winners(v);
             if !winners.is_empty() {
