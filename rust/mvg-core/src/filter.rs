@@ -258,7 +258,16 @@ impl Moments {
 
     /// Relative disagreement `|d_p * fit(p) - 1|` of depth `dp` at offset `(dx, dy)` from the
     /// window centre, and the fit's relative spread (see the module docs). Needs `count > 0`.
+    #[cfg(test)]
     fn deviation(&self, dp: f64, dx: f64, dy: f64, min_extent: f64) -> (f64, f64) {
+        let fit = self.fit(dp, dx, dy, min_extent);
+        (fit.deviation, fit.spread())
+    }
+
+    /// The fit at depth `dp`, offset `(dx, dy)` from the window centre: its relative
+    /// disagreement with `dp`, and what [`Fit::spread`] needs. Needs `count > 0`.
+    #[inline(always)]
+    fn fit(&self, dp: f64, dx: f64, dy: f64, min_extent: f64) -> Fit {
         let [w, x, y, z, xx, xy, yy, xz, yz, zz] = self.sums;
         let (mx, my, mz) = (x / w, y / w, z / w);
         let cxx = xx / w - mx * mx;
@@ -266,7 +275,6 @@ impl Moments {
         let cyy = yy / w - my * my;
         let cxz = xz / w - mx * mz;
         let cyz = yz / w - my * mz;
-        let czz = zz / w - mz * mz;
         let half = (cxx - cyy) * 0.5;
         let smallest = (cxx + cyy) * 0.5 - (half * half + cxy * cxy).sqrt();
         let det = cxx * cyy - cxy * cxy;
@@ -276,9 +284,40 @@ impl Moments {
             (0.0, 0.0)
         };
         let fit = mz + bx * (dx - mx) + by * (dy - my);
+        Fit {
+            deviation: (dp * fit - 1.0).abs(),
+            w,
+            zz,
+            mz,
+            bx,
+            by,
+            cxz,
+            cyz,
+        }
+    }
+}
+
+/// A fit of [`Moments::fit`]: `deviation` is `|d_p * fit(p) - 1|`; the rest is what its
+/// spread needs, computed only when asked ([`Fit::spread`]).
+struct Fit {
+    deviation: f64,
+    w: f64,
+    zz: f64,
+    mz: f64,
+    bx: f64,
+    by: f64,
+    cxz: f64,
+    cyz: f64,
+}
+
+impl Fit {
+    /// The fit's weighted RMS residual relative to the mean inverse depth (>= 0, inf or NaN).
+    #[inline(always)]
+    fn spread(&self) -> f64 {
+        let czz = self.zz / self.w - self.mz * self.mz;
         // `f64::max` ignores a NaN operand (numpy's `fmax`).
-        let residual = (czz - bx * cxz - by * cyz).max(0.0);
-        ((dp * fit - 1.0).abs(), residual.sqrt() / mz)
+        let residual = (czz - self.bx * self.cxz - self.by * self.cyz).max(0.0);
+        residual.sqrt() / self.mz
     }
 }
 
@@ -607,9 +646,14 @@ impl Clean<'_, '_> {
         if m.count == 0 {
             return true;
         }
-        let (deviation, spread) =
-            m.deviation(dp, f64::from(hit.dx), f64::from(hit.dy), s.min_extent);
-        deviation > s.tolerance + s.spread_factor * spread
+        let fit = m.fit(dp, f64::from(hit.dx), f64::from(hit.dy), s.min_extent);
+        // The bound `tolerance + spread_factor * spread` is at least `tolerance` (the factor
+        // is >= 0 and finite, the spread >= 0, inf or NaN, and a NaN bound keeps p too), so a
+        // deviation within the tolerance keeps p whatever the spread: it is not computed.
+        if fit.deviation <= s.tolerance {
+            return false;
+        }
+        fit.deviation > s.tolerance + s.spread_factor * fit.spread()
     }
 
     /// Pixels removed among the hints of rows `rows`, row by row.
