@@ -51,7 +51,9 @@ def report() -> int:
     import json
 
     table = []
-    for path in sorted(RESULTS.glob("t4-*__*.json")) + sorted(RESULTS.glob("t5b-*__*.json")):
+    # t2-interp-fmvg: the fmvg hints interpolated, no network (experiments/table2.py), the floor.
+    paths = sorted(RESULTS.glob("t2-interp-fmvg__*.json"))
+    for path in paths + sorted(RESULTS.glob("t4-*__*.json")) + sorted(RESULTS.glob("t5b-*__*.json")):
         row, test = path.stem.split("__")
         metrics = json.loads(path.read_text())
         table.append([row, test, metrics["images"], *(metrics[m] for m in METRICS)])
