@@ -7,7 +7,7 @@ Rows (``runner.synth_row`` protocol: synthetic train split, Adam 1e-3, batch 1):
   view's own 3 % hints and its image (the usual depth-completion setting);
 - ``t2-guidenet-fmvg``: the same network with the filtered multi-view hints (fmvg), the exact
   input the guided MVS networks get, plus the reference image;
-- ``t2-interp-fmvg``: no network: the fmvg hints linearly interpolated over their Delaunay
+- ``t2-interp-{g,mvg,fmvg}``: no network: the hints linearly interpolated over their Delaunay
   triangulation (nearest hint outside it), the floor any completion network must beat;
 - for comparison, Table 1's ``t1-mvsnet-fmvg`` and Table 4's ``t4-cas_mvsnet-fmvg`` (run those
   scripts first; their rows are read from the cache).
@@ -46,12 +46,13 @@ def interpolate_hints(hints: np.ndarray) -> np.ndarray:
 
 
 def interpolation_row(name: str, data: DataConfig) -> dict:
-    """Depth metrics of :func:`interpolate_hints` on every sample of ``data`` (cached like an evaluation)."""
+    """Depth metrics of :func:`interpolate_hints` on every sample of ``data`` (cached like an
+    evaluation, as row ``t2-interp-<guidance>``)."""
     from mvg.evaluate import DepthMetrics
     from mvg.fsutil import atomic_write_text
     from mvg.train import build_dataset
 
-    path = RESULTS / f"t2-interp-fmvg__{name}.json"
+    path = RESULTS / f"t2-interp-{data.guidance}__{name}.json"
     if path.is_file():
         return json.loads(path.read_text())
     dataset = build_dataset(data)
@@ -66,19 +67,19 @@ def interpolation_row(name: str, data: DataConfig) -> dict:
     return result
 
 
-def interpolation_tests(test_root: str) -> dict[str, DataConfig]:
-    """The data of ``synth-test`` and ``hololens-test`` with fmvg hints, as ``mvg eval`` builds them."""
+def interpolation_tests(test_root: str, guidance: str = "fmvg") -> dict[str, DataConfig]:
+    """The data of ``synth-test`` and ``hololens-test`` with ``guidance`` hints at 3 %, as ``mvg eval`` builds them."""
     holo = {"keyframes": "keyframes.txt", "height": 128, "width": 192}
     return {
-        "synth-test": DataConfig(root=synth_data(), guidance="fmvg", num_views=5, split="test", seed=0),
+        "synth-test": DataConfig(root=synth_data(), guidance=guidance, num_views=5, split="test", seed=0),
         "hololens-test": DataConfig(
-            root=test_root, layout="rgbd", guidance="fmvg", num_views=4, seed=0, poses="world_from_cam", options=holo
+            root=test_root, layout="rgbd", guidance=guidance, num_views=4, seed=0, poses="world_from_cam", options=holo
         ),
     }
 
 
 def report() -> int:
-    names = ["t2-interp-fmvg", "t2-guidenet-g", "t2-guidenet-fmvg", *COMPARED]
+    names = ["t2-interp-g", "t2-interp-mvg", "t2-interp-fmvg", "t2-guidenet-g", "t2-guidenet-fmvg", *COMPARED]
     return publish("Table 2: guided depth completion vs guided MVS (synthetic training)", names, TESTS)
 
 
@@ -93,8 +94,9 @@ def main(argv: list[str] | None = None) -> int:
         train(row)
         evaluate(row, synth_test())
         evaluate(row, hololens_test(test_root))
-    for name, data in interpolation_tests(str(test_root)).items():
-        interpolation_row(name, data)
+    for guidance in ("g", "mvg", "fmvg"):
+        for name, data in interpolation_tests(str(test_root), guidance).items():
+            interpolation_row(name, data)
     return report()
 
 
