@@ -36,6 +36,7 @@ class Row:
     iters: int
     init: str | None = None  # name of the row whose checkpoint initialises this one (fine-tuning)
     threads: int = 1
+    extends: str | None = None  # name of a row this one continues exactly (its schedule, longer)
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,9 @@ def train(row: Row) -> Path:
         if checkpoint_step(last) >= row.iters:
             return last
         _mvg(["train", "--resume", str(last), "--iters", str(row.iters)], row.threads)
+        return last
+    if row.extends is not None:  # resume the other row's run bit for bit, into this row's folder
+        _mvg(["train", "--resume", str(RUNS / row.extends / "last.pt"), "--out", str(out), "--iters", str(row.iters)], row.threads)
         return last
     args = ["train", *row.train_args, "--iters", str(row.iters), "--out", str(out)]
     if row.init is not None:

@@ -14,11 +14,12 @@ with 1 % and 3 % relative noise, and with 5 % outliers (at 3 %). The goal (issue
 with no hints the robust model within 5 % of the unguided one, at 3 % at least as good as the
 fixed-density model.
 
-    python experiments/table6.py [--iters 600] [--report-only]
+    python experiments/table6.py [--iters 600] [--longer 900] [--report-only]
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 from runner import Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
@@ -40,11 +41,19 @@ CONDITIONS = {
 }
 
 
-def rows(iters: int) -> list[Row]:
-    return [
+def rows(iters: int, longer: int = 0) -> list[Row]:
+    """The three models; with ``longer`` > ``iters`` also each of them continued to ``longer`` steps
+    (rows ``t6-<model>-<longer>``, the same runs resumed exactly, in their own folders)."""
+    base = [
         synth_row(f"t1-{MODEL}-none", MODEL, "none", iters),
         synth_row(f"t1-{MODEL}-fmvg", MODEL, "fmvg", iters),
         synth_row(f"t6-{MODEL}-fmvg-robust", MODEL, "fmvg", iters, "--set", f"data.options.hint_augment={AUGMENT}"),
+    ]
+    if longer <= iters:
+        return base
+    return base + [
+        dataclasses.replace(row, name=f"t6-{row.name.split('-', 1)[1]}-{longer}", iters=longer, extends=row.name)
+        for row in base
     ]
 
 
@@ -56,19 +65,20 @@ def test_names() -> list[str]:
     return [f"synth-{c}" for c in CONDITIONS] + [f"hololens-{c}" for c in HOLOLENS_CONDITIONS]
 
 
-def report(iters: int) -> int:
-    names = [row.name for row in rows(iters)]
+def report(iters: int, longer: int = 0) -> int:
+    names = [row.name for row in rows(iters, longer)]
     return publish("Table 6: hint density, noise and outliers at test time (synthetic test scenes)", names, test_names())
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = experiment_parser(__doc__, 600)
+    parser.add_argument("--longer", type=int, default=0, help="also continue every model to this many steps")
     args = parser.parse_args(argv)
     configure_logging()
     if args.report_only:
-        return report(args.iters)
+        return report(args.iters, args.longer)
     _, test_root = hololens_parts(0.6)
-    for row in rows(args.iters):
+    for row in rows(args.iters, args.longer):
         train(row)
         for condition, extra in CONDITIONS.items():
             # The unguided model ignores hints: one evaluation stands for every condition.
@@ -77,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             evaluate(row, synth_test("--guidance", "fmvg", *extra, name=f"synth-{condition}"))
             if condition in HOLOLENS_CONDITIONS:
                 evaluate(row, hololens_test(test_root, "--guidance", "fmvg", *extra, name=f"hololens-{condition}"))
-    return report(args.iters)
+    return report(args.iters, args.longer)
 
 
 if __name__ == "__main__":
