@@ -57,8 +57,9 @@ def mvg_density(root: str, samples: int = 32) -> float:
 def row_spec(key: str, iters: int, root: str) -> tuple[Row, tuple[str, ...]]:
     """The training row of ``key`` and the extra evaluation arguments its hints need."""
     name = f"t1-{MODEL}-{key}"
-    if key == "g-dense":
-        return synth_row(name, MODEL, "g", iters, density=mvg_density(root)), ()
+    if key == "g-dense":  # tested at that density too (the HoloLens test's default is 3 %)
+        density = mvg_density(root)
+        return synth_row(name, MODEL, "g", iters, density=density), ("--density", f"{density:g}")
     if key.endswith("-ref"):
         compat = ("--set", "data.options.hint_compat=reference")
         return synth_row(name, MODEL, key[: -len("-ref")], iters, *compat), ("--data-option", "hint_compat=reference")
