@@ -224,7 +224,7 @@ class GuideNet(MVSModel):
 
         Attributes:
             channels: channels per scale, full resolution first (4 scales: H and W must be
-                multiples of 8). The default gives about 0.93M parameters.
+                multiples of 8). The default gives 878,610 parameters.
             kernel_size: ``K`` of the spatially-variant depthwise kernels.
             confidence_threshold: a pixel counts as correct for the confidence target when its
                 depth error is below this fraction of ``depth_max - depth_min``.
