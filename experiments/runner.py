@@ -85,33 +85,31 @@ def train(row: Row) -> Path:
     return last
 
 
-def evaluate(row: Row, test: Test, *, threads: int = 2) -> dict:
-    """Metrics of ``row``'s checkpoint on ``test`` (cached in experiments/results)."""
+def _cached_json(row: Row, result: Path, command: Sequence[str], threads: int) -> dict:
+    """``result``'s JSON, written first by ``mvg <command> --ckpt CKPT ... --json result`` unless it is
+    newer than ``row``'s checkpoint (``command`` gets ``--ckpt`` and ``--json`` appended)."""
     ckpt = RUNS / row.name / "last.pt"
-    result = RESULTS / f"{row.name}__{test.name}.json"
-    if result.is_file() and ckpt.is_file() and result.stat().st_mtime >= ckpt.stat().st_mtime:
-        return json.loads(result.read_text())
-    if not ckpt.is_file():
-        raise FileNotFoundError(f"{ckpt}: train row {row.name!r} first")
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    extra = list(test.overrides.get(row.name, ()))
-    _mvg(["eval", "--ckpt", str(ckpt), *test.eval_args, *extra, "--json", str(result)], threads)
-    return json.loads(result.read_text())
-
-
-def reconstruct(row: Row, scene: Path, *, threads: int = 2) -> dict:
-    """``mvg reconstruct --json`` of ``row``'s checkpoint on one scene (hints as trained; cached in
-    experiments/results/clouds): depth metrics and the fused cloud's accuracy/completeness."""
-    ckpt = RUNS / row.name / "last.pt"
-    result = RESULTS / "clouds" / f"{row.name}__{scene.name}.json"
     if result.is_file() and ckpt.is_file() and result.stat().st_mtime >= ckpt.stat().st_mtime:
         return json.loads(result.read_text())
     if not ckpt.is_file():
         raise FileNotFoundError(f"{ckpt}: train row {row.name!r} first")
     result.parent.mkdir(parents=True, exist_ok=True)
-    out = RUNS / "recon" / row.name / scene.name
-    _mvg(["reconstruct", "--scene", str(scene), "--ckpt", str(ckpt), "--out", str(out), "--seed", "0", "--json", str(result)], threads)
+    _mvg([*command, "--ckpt", str(ckpt), "--json", str(result)], threads)
     return json.loads(result.read_text())
+
+
+def evaluate(row: Row, test: Test, *, threads: int = 2) -> dict:
+    """Metrics of ``row``'s checkpoint on ``test`` (cached in experiments/results)."""
+    extra = list(test.overrides.get(row.name, ()))
+    return _cached_json(row, RESULTS / f"{row.name}__{test.name}.json", ["eval", *test.eval_args, *extra], threads)
+
+
+def reconstruct(row: Row, scene: Path, *, threads: int = 2) -> dict:
+    """``mvg reconstruct --json`` of ``row``'s checkpoint on one scene (hints as trained; cached in
+    experiments/results/clouds): depth metrics and the fused cloud's accuracy/completeness."""
+    out = RUNS / "recon" / row.name / scene.name
+    command = ["reconstruct", "--scene", str(scene), "--out", str(out), "--seed", "0"]
+    return _cached_json(row, RESULTS / "clouds" / f"{row.name}__{scene.name}.json", command, threads)
 
 
 def split_scenes(root: str | Path, split: str) -> list[Path]:

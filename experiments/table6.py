@@ -61,6 +61,11 @@ def rows(iters: int, longer: int = 0) -> list[Row]:
 HOLOLENS_CONDITIONS = ("d0", "d0.03")
 
 
+def _guidance(row: Row) -> str:
+    """The hint mode ``row`` is trained with (its ``--guidance`` argument)."""
+    return row.train_args[row.train_args.index("--guidance") + 1]
+
+
 def test_names() -> list[str]:
     return [f"synth-{c}" for c in CONDITIONS] + [f"hololens-{c}" for c in HOLOLENS_CONDITIONS]
 
@@ -82,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         train(row)
         for condition, extra in CONDITIONS.items():
             # The unguided model ignores hints: one evaluation stands for every condition.
-            if row.name.endswith("-none") and condition != "d0.03":
+            if _guidance(row) == "none" and condition != "d0.03":
                 continue
             evaluate(row, synth_test("--guidance", "fmvg", *extra, name=f"synth-{condition}"))
             if condition in HOLOLENS_CONDITIONS:
