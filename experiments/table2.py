@@ -12,16 +12,20 @@ Rows (``runner.synth_row`` protocol: synthetic train split, Adam 1e-3, batch 1):
 - for comparison, Table 1's ``t1-mvsnet-fmvg`` and Table 4's ``t4-cas_mvsnet-fmvg`` (run those
   scripts first; their rows are read from the cache).
 
-    python experiments/table2.py [--iters 600] [--report-only]
+- with ``--longer N``: ``t2-guidenet-{g,fmvg}-N``, the same runs continued exactly to N steps
+  (GuideNet is the cheapest network to train, about 0.3 s per step).
+
+    python experiments/table2.py [--iters 600] [--longer 2000] [--report-only]
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 
 import numpy as np
-from runner import RESULTS, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
+from runner import RESULTS, Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
 from runner import synth_data, synth_row, synth_test, train
 
 from mvg.config import DataConfig
@@ -78,26 +82,35 @@ def interpolation_tests(test_root: str, guidance: str = "fmvg") -> dict[str, Dat
     }
 
 
-def report() -> int:
-    names = ["t2-interp-g", "t2-interp-mvg", "t2-interp-fmvg", "t2-guidenet-g", "t2-guidenet-fmvg", *COMPARED]
+def rows(iters: int, longer: int = 0) -> list[Row]:
+    """The GuideNet rows, and with ``longer`` > ``iters`` each of them continued to ``longer`` steps."""
+    base = [synth_row(f"t2-guidenet-{guidance}", "guidenet", guidance, iters) for guidance in ("g", "fmvg")]
+    if longer <= iters:
+        return base
+    return base + [dataclasses.replace(row, name=f"{row.name}-{longer}", iters=longer, extends=row.name) for row in base]
+
+
+def report(iters: int, longer: int = 0) -> int:
+    names = ["t2-interp-g", "t2-interp-mvg", "t2-interp-fmvg", *(row.name for row in rows(iters, longer)), *COMPARED]
     return publish("Table 2: guided depth completion vs guided MVS (synthetic training)", names, TESTS)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = experiment_parser(__doc__, 600).parse_args(argv)
+    parser = experiment_parser(__doc__, 600)
+    parser.add_argument("--longer", type=int, default=0, help="also continue the GuideNet rows to this many steps")
+    args = parser.parse_args(argv)
     configure_logging()
     if args.report_only:
-        return report()
+        return report(args.iters, args.longer)
     _, test_root = hololens_parts(0.6)
-    for guidance in ("g", "fmvg"):
-        row = synth_row(f"t2-guidenet-{guidance}", "guidenet", guidance, args.iters)
+    for row in rows(args.iters, args.longer):
         train(row)
         evaluate(row, synth_test())
         evaluate(row, hololens_test(test_root))
     for guidance in ("g", "mvg", "fmvg"):
         for name, data in interpolation_tests(str(test_root), guidance).items():
             interpolation_row(name, data)
-    return report()
+    return report(args.iters, args.longer)
 
 
 if __name__ == "__main__":

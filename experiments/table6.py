@@ -7,7 +7,11 @@ Models (MVSNet, the protocol of ``runner.synth_row``, the same steps as Table 1)
 - ``t1-mvsnet-fmvg``: fmvg trained at a fixed 3 % (Table 1's row);
 - ``t6-mvsnet-fmvg-robust``: fmvg trained with per-sample random hints (``hint_augment``): no
   hints at all with probability ``empty``, otherwise a density log-uniform in ``density``, relative
-  noise uniform in ``noise`` and an outlier fraction uniform in ``outliers``.
+  noise uniform in ``noise`` and an outlier fraction uniform in ``outliers``;
+- ``t6-mvsnet-fmvg-robust-warm`` (with ``--longer``): the unguided model's ``iters`` steps
+  continued for ``longer - iters`` steps with fmvg hints under ``AUGMENT_WARM`` (a larger share of
+  samples without hints), so that it keeps what the unguided model learned; ``longer`` steps in
+  all, compared with the ``longer``-step unguided and fixed-density models.
 
 Each is tested on the synthetic test scenes with fmvg hints at densities 0, 0.5, 1, 3 and 10 %,
 with 1 % and 3 % relative noise, and with 5 % outliers (at 3 %). The goal (issue 8, item 5):
@@ -28,6 +32,8 @@ from runner import synth_row, synth_test, train
 MODEL = "mvsnet"
 #: Training hint conditions of the robust model (see mvg.data.sample.HintAugment).
 AUGMENT = "{density: [0.005, 0.1], empty: 0.2, noise: [0.0, 0.03], outliers: [0.0, 0.05]}"
+#: The same for the warm-started robust model, with more samples without hints.
+AUGMENT_WARM = "{density: [0.005, 0.1], empty: 0.3, noise: [0.0, 0.03], outliers: [0.0, 0.05]}"
 #: Test conditions: name -> extra ``mvg eval`` arguments (fmvg hints, seed 0).
 CONDITIONS = {
     "d0": ("--density", "0"),
@@ -51,10 +57,12 @@ def rows(iters: int, longer: int = 0) -> list[Row]:
     ]
     if longer <= iters:
         return base
+    warm = synth_row(f"t6-{MODEL}-fmvg-robust-warm", MODEL, "fmvg", longer - iters,
+                     "--set", f"data.options.hint_augment={AUGMENT_WARM}")
     return base + [
         dataclasses.replace(row, name=f"t6-{row.name.split('-', 1)[1]}-{longer}", iters=longer, extends=row.name)
         for row in base
-    ]
+    ] + [dataclasses.replace(warm, init=base[0].name)]
 
 
 #: Conditions also tested on the HoloLens test part (real sensor depth, no fine-tuning).
