@@ -11,14 +11,19 @@ Models (MVSNet, the protocol of ``runner.synth_row``, the same steps as Table 1)
 - ``t6-mvsnet-fmvg-robust-warm`` (with ``--longer``): the unguided model's ``iters`` steps
   continued for ``longer - iters`` steps with fmvg hints under ``AUGMENT_WARM`` (a larger share of
   samples without hints), so that it keeps what the unguided model learned; ``longer`` steps in
-  all, compared with the ``longer``-step unguided and fixed-density models.
+  all, compared with the ``longer``-step unguided and fixed-density models;
+- ``t6-mvsnet-fmvg-adapter`` (with ``--longer``): the ``longer``-step unguided model, frozen
+  (``train.freeze``), plus a :class:`~mvg.models.hintbranch.HintBranch` trained for
+  ``longer - iters`` steps with fmvg hints under ``AUGMENT_ADAPTER``. Without hints it *is* the
+  unguided model (the branch adds exactly zero and the modulation factor is exactly one);
+  ``--adapter-longer N`` also continues it exactly to N branch steps.
 
 Each is tested on the synthetic test scenes with fmvg hints at densities 0, 0.5, 1, 3 and 10 %,
 with 1 % and 3 % relative noise, and with 5 % outliers (at 3 %). The goal (issue 8, item 5):
 with no hints the robust model within 5 % of the unguided one, at 3 % at least as good as the
 fixed-density model.
 
-    python experiments/table6.py [--iters 600] [--longer 900] [--report-only]
+    python experiments/table6.py [--iters 600] [--longer 900] [--adapter-longer 600] [--report-only]
 """
 
 from __future__ import annotations
@@ -34,6 +39,8 @@ MODEL = "mvsnet"
 AUGMENT = "{density: [0.005, 0.1], empty: 0.2, noise: [0.0, 0.03], outliers: [0.0, 0.05]}"
 #: The same for the warm-started robust model, with more samples without hints.
 AUGMENT_WARM = "{density: [0.005, 0.1], empty: 0.3, noise: [0.0, 0.03], outliers: [0.0, 0.05]}"
+#: The same for the hint branch (samples without hints would teach it nothing).
+AUGMENT_ADAPTER = "{density: [0.005, 0.1], noise: [0.0, 0.03], outliers: [0.0, 0.05]}"
 #: Test conditions: name -> extra ``mvg eval`` arguments (fmvg hints, seed 0).
 CONDITIONS = {
     "d0": ("--density", "0"),
@@ -47,7 +54,7 @@ CONDITIONS = {
 }
 
 
-def rows(iters: int, longer: int = 0) -> list[Row]:
+def rows(iters: int, longer: int = 0, adapter_longer: int = 0) -> list[Row]:
     """The three models; with ``longer`` > ``iters`` also each of them continued to ``longer`` steps
     (rows ``t6-<model>-<longer>``, the same runs resumed exactly, in their own folders)."""
     base = [
@@ -59,10 +66,17 @@ def rows(iters: int, longer: int = 0) -> list[Row]:
         return base
     warm = synth_row(f"t6-{MODEL}-fmvg-robust-warm", MODEL, "fmvg", longer - iters,
                      "--set", f"data.options.hint_augment={AUGMENT_WARM}")
-    return base + [
+    adapter = synth_row(f"t6-{MODEL}-fmvg-adapter", MODEL, "fmvg", longer - iters,
+                        "--set", f"data.options.hint_augment={AUGMENT_ADAPTER}", "--set", "model.options.hint_branch=8",
+                        "--set", "train.freeze=[feature, regularizer]")
+    continued = [
         dataclasses.replace(row, name=f"t6-{row.name.split('-', 1)[1]}-{longer}", iters=longer, extends=row.name)
         for row in base
-    ] + [dataclasses.replace(warm, init=base[0].name)]
+    ]
+    adapter = dataclasses.replace(adapter, init=continued[0].name)
+    extra = [dataclasses.replace(adapter, name=f"{adapter.name}-{adapter_longer}", iters=adapter_longer,
+                                 extends=adapter.name)] if adapter_longer > adapter.iters else []
+    return base + continued + [dataclasses.replace(warm, init=base[0].name), adapter, *extra]
 
 
 #: Conditions also tested on the HoloLens test part (real sensor depth, no fine-tuning).
@@ -78,20 +92,22 @@ def test_names() -> list[str]:
     return [f"synth-{c}" for c in CONDITIONS] + [f"hololens-{c}" for c in HOLOLENS_CONDITIONS]
 
 
-def report(iters: int, longer: int = 0) -> int:
-    names = [row.name for row in rows(iters, longer)]
+def report(iters: int, longer: int = 0, adapter_longer: int = 0) -> int:
+    names = [row.name for row in rows(iters, longer, adapter_longer)]
     return publish("Table 6: hint density, noise and outliers at test time (synthetic test scenes)", names, test_names())
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = experiment_parser(__doc__, 600)
     parser.add_argument("--longer", type=int, default=0, help="also continue every model to this many steps")
+    parser.add_argument("--adapter-longer", type=int, default=0,
+                        help="also continue the hint-branch row to this many (branch) steps")
     args = parser.parse_args(argv)
     configure_logging()
     if args.report_only:
-        return report(args.iters, args.longer)
+        return report(args.iters, args.longer, args.adapter_longer)
     _, test_root = hololens_parts(0.6)
-    for row in rows(args.iters, args.longer):
+    for row in rows(args.iters, args.longer, args.adapter_longer):
         train(row)
         for condition, extra in CONDITIONS.items():
             # The unguided model ignores hints: one evaluation stands for every condition.
@@ -100,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             evaluate(row, synth_test("--guidance", "fmvg", *extra, name=f"synth-{condition}"))
             if condition in HOLOLENS_CONDITIONS:
                 evaluate(row, hololens_test(test_root, "--guidance", "fmvg", *extra, name=f"hololens-{condition}"))
-    return report(args.iters, args.longer)
+    return report(args.iters, args.longer, args.adapter_longer)
 
 
 if __name__ == "__main__":

@@ -155,8 +155,14 @@ def load_checkpoint(
     return payload
 
 
-def restore_model(model: torch.nn.Module, checkpoint: Mapping[str, Any], *, path: str | Path = "checkpoint") -> None:
-    """Load the checkpoint's weights into ``model`` (strict), with a clear error on mismatch."""
+def restore_model(
+    model: torch.nn.Module, checkpoint: Mapping[str, Any], *, path: str | Path = "checkpoint", allow_missing: bool = False
+) -> list[str]:
+    """Load the checkpoint's weights into ``model``, with a clear error on mismatch.
+
+    Strict unless ``allow_missing``: then weights of ``model`` that the checkpoint lacks (e.g. a
+    new hint branch) keep their values and are returned; weights the model lacks still fail.
+    """
     net = _unwrap(model)
     spec = checkpoint["model"]
     if getattr(net, "name", None) != spec["name"]:
@@ -165,11 +171,12 @@ def restore_model(model: torch.nn.Module, checkpoint: Mapping[str, Any], *, path
         result = net.load_state_dict(checkpoint["state_dict"], strict=False)
     except RuntimeError as exc:  # a tensor of another shape
         raise CheckpointError(f"{path}: weights do not fit this {spec['name']} configuration: {str(exc).splitlines()[-1].strip()}") from None
-    if result.missing_keys or result.unexpected_keys:
+    if (result.missing_keys and not allow_missing) or result.unexpected_keys:
         raise CheckpointError(
             f"{path}: weights do not fit this {spec['name']} configuration "
             f"(missing {result.missing_keys[:3]}, unexpected {result.unexpected_keys[:3]})"
         )
+    return list(result.missing_keys)
 
 
 def load_model(

@@ -168,6 +168,9 @@ class TrainConfig:
         seed: seed of model initialisation and data order.
         out: output folder (``last.pt``, ``metrics.csv``, ``config.yaml``).
         tensorboard: also log to TensorBoard (needs the ``tensorboard`` package).
+        freeze: names of submodules whose weights stay as initialised (e.g. ``["feature",
+            "regularizer"]`` to train only an MVSNet ``hint_branch`` on top of a ``--init``
+            network); their normalisation layers also keep their running statistics.
     """
 
     iters: int = 1000
@@ -182,8 +185,11 @@ class TrainConfig:
     seed: int = 0
     out: str = "runs/train"
     tensorboard: bool = False
+    freeze: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        if any(not isinstance(name, str) or not name for name in self.freeze):
+            raise ValueError(f"freeze: expected submodule names, got {list(self.freeze)!r}")
         for name in ("iters", "batch_size", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")

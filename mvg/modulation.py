@@ -130,6 +130,35 @@ def downsample_hints(hints: torch.Tensor, size: tuple[int, int], mode: Downsampl
     return torch.where(torch.isfinite(nearest), nearest, torch.zeros_like(nearest))
 
 
+def _gaussian(hypotheses: torch.Tensor, hints: torch.Tensor, width: float | torch.Tensor) -> torch.Tensor:
+    """``g = exp(-(z - z*)^2 / (2 c^2))``, ``[B, D, h, w]`` (detached), computed in one full-size
+    buffer updated in place (each temporary of that size costs as much as the math)."""
+    hypotheses = hypotheses.detach()
+    hints = hints.detach().to(hypotheses.dtype)
+    if isinstance(width, torch.Tensor):
+        scale = -0.5 / width.detach().to(hypotheses.dtype).square()
+    else:
+        scale = -0.5 / float(width) ** 2
+    return (hypotheses - hints).square_().mul_(scale).exp_()
+
+
+def hint_volume(hypotheses: torch.Tensor, hints: torch.Tensor, *, width: float | torch.Tensor) -> torch.Tensor:
+    """The hints as a volume: ``v g`` (the Gaussian of Eq. 4 at hint pixels, exactly 0 elsewhere).
+
+    Args:
+        hypotheses: ``[B, D, h, w]`` hypothesis depths (or broadcastable, e.g. ``[B, D, 1, 1]``).
+        hints: ``[B, 1, h, w]`` hint depths, 0 = no hint.
+        width: Gaussian width ``c`` in depth units (see :func:`modulation_factor`).
+
+    Returns:
+        ``[B, D, h, w]``, detached; all zeros when there are no hints.
+    """
+    if hints.dim() != 4 or hints.shape[1] != 1:
+        raise ValueError(f"hints: expected [B, 1, h, w], got {list(hints.shape)}")
+    valid = (hints.detach().to(hypotheses.dtype) > 0).to(hypotheses.dtype)
+    return _gaussian(hypotheses, hints, width).mul_(valid)
+
+
 def modulation_factor(
     hypotheses: torch.Tensor,
     hints: torch.Tensor,
@@ -155,14 +184,8 @@ def modulation_factor(
     if form not in _FORMS:
         raise ValueError(f"form: expected one of {_FORMS}, got {form!r}")
     hypotheses = hypotheses.detach()
-    hints = hints.detach().to(hypotheses.dtype)
-    valid = (hints > 0).to(hypotheses.dtype)  # [B, 1, h, w]: small; the per-hypothesis work below
-    # updates one full-size buffer in place (each temporary of that size costs as much as the math).
-    if isinstance(width, torch.Tensor):
-        scale = -0.5 / width.detach().to(hypotheses.dtype).square()
-    else:
-        scale = -0.5 / float(width) ** 2
-    gauss = (hypotheses - hints).square_().mul_(scale).exp_()  # exp(-(z - z*)^2 / (2 c^2))
+    valid = (hints.detach().to(hypotheses.dtype) > 0).to(hypotheses.dtype)  # [B, 1, h, w]: small
+    gauss = _gaussian(hypotheses, hints, width)
     if form == "variance":  # 1 - v + v k (1 - g) = (1 - v + v k) - (v k) g
         return gauss.mul_(-k * valid).add_(1.0 - valid + k * valid)
     return gauss.mul_(k * valid).add_(1.0 - valid)  # 1 - v + v k g
@@ -231,6 +254,25 @@ def gaussian_width(
     return config.c * scale
 
 
+def stage_hint_volume(
+    hypotheses: torch.Tensor,
+    hints: torch.Tensor | None,
+    size: tuple[int, int],
+    *,
+    config: GuidanceConfig | None,
+    stage: int,
+    interval: float | torch.Tensor | None = None,
+    depth_range: float | torch.Tensor | None = None,
+) -> torch.Tensor | None:
+    """:func:`hint_volume` at a stage of ``size`` ``(h, w)``, with the hints and width that
+    :func:`guide_volume` uses there; None when the stage is not guided."""
+    if hints is None or config is None or not config.guides(stage):
+        return None
+    stage_hints = downsample_hints(hints, size, config.downsample)
+    width = gaussian_width(config, interval=interval, depth_range=depth_range)
+    return hint_volume(hypotheses, stage_hints, width=width)
+
+
 def guide_volume(
     volume: torch.Tensor,
     hypotheses: torch.Tensor,
@@ -270,6 +312,8 @@ __all__ = [
     "downsample_hints",
     "gaussian_width",
     "guide_volume",
+    "hint_volume",
     "modulate_volume",
     "modulation_factor",
+    "stage_hint_volume",
 ]

@@ -258,6 +258,30 @@ def build_network(config: ExperimentConfig) -> torch.nn.Module:
         )
 
 
+def _prefixes(names: Sequence[str]) -> str:
+    """``["a.b.w", "a.b.v", "c.w"]`` -> ``"a.b.*, c.*"`` (the modules of parameter names)."""
+    return ", ".join(sorted({n.rsplit(".", 1)[0] + ".*" for n in names}))
+
+
+def freeze_modules(net: torch.nn.Module, names: Sequence[str]) -> list[torch.nn.Module]:
+    """Stop training the submodules ``names`` of ``net`` (``requires_grad`` off); return them.
+
+    Raises:
+        ValueError: a name is not a submodule of ``net``, or freezing leaves nothing to train.
+    """
+    modules = dict(net.named_modules())
+    frozen = []
+    for name in names:
+        if name not in modules or not name:
+            children = sorted(n for n, _ in net.named_children())
+            raise ValueError(f"train.freeze: {name!r} is not a submodule of {type(net).__name__}; expected some of {children}")
+        frozen.append(modules[name])
+        modules[name].requires_grad_(False)
+    if names and not any(p.requires_grad for p in net.parameters()):
+        raise ValueError(f"train.freeze: {list(names)} leaves no weights to train")
+    return frozen
+
+
 def _resume_checkpoint(config: ExperimentConfig, resume: str | Path | bool | None) -> tuple[Path | None, dict | None]:
     if not resume:
         return None, None
@@ -321,8 +345,12 @@ class _Trainer:
         self.out = Path(tc.out)
         self.net = build_network(config)
         if init is not None:  # before the data: a checkpoint that does not fit fails at once
-            restore_model(self.net, init[1], path=init[0])
+            # Weights the checkpoint lacks (a new hint branch) keep their fresh initialisation.
+            new = restore_model(self.net, init[1], path=init[0], allow_missing=True)
             log.info("initialised %s from %s", config.model.name, init[0])
+            if new:
+                log.warning("%d tensors not in %s start fresh: %s", len(new), init[0], _prefixes(new))
+        self.frozen = freeze_modules(self.net, tc.freeze)
         self.dataset = build_dataset(config.data, split="train")
         if len(self.dataset) < tc.batch_size * dist.world_size:
             raise ValueError(
@@ -330,7 +358,8 @@ class _Trainer:
                 f"on each of {dist.world_size} processes"
             )
         self.net.to(device)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=tc.lr, betas=(0.9, 0.999), weight_decay=tc.weight_decay)
+        trainable = [p for p in self.net.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(trainable, lr=tc.lr, betas=(0.9, 0.999), weight_decay=tc.weight_decay)
         self.scaler = torch.amp.GradScaler("cuda", enabled=amp)
         self.metrics_log = MetricsLog(self.out / METRICS_NAME, tensorboard=tc.tensorboard and dist.is_main)
         self.num_batches = len(self._batches(0))
@@ -384,6 +413,8 @@ class _Trainer:
         started = time.perf_counter()
         batch = to_device(batch, self.device)
         model.train()
+        for module in self.frozen:  # fixed running statistics (and no dropout) where frozen
+            module.eval()
         with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.amp):
             outputs = model(batch)
         loss, logs = self.net.loss(outputs, batch)

@@ -4,7 +4,9 @@ A stride-4 2-D feature network (8-16-32 channels), one variance volume over the 
 ``depth_values`` at 1/4 resolution, a 3-D U-Net regulariser, ``softmax(-cost)`` and soft-argmin
 depth, photometric confidence, and a bilinear x4 upsampling of depth and confidence to the input
 resolution (no refinement network, as trained by the guided-MVS authors). The guided variant
-modulates the volume (its only stage, index 1) before regularisation.
+modulates the volume (its only stage, index 1) before regularisation, and with
+``Config.hint_branch`` also adds a :class:`~mvg.models.hintbranch.HintBranch` residual to the
+regularised cost.
 """
 
 from __future__ import annotations
@@ -20,8 +22,9 @@ from mvg.geometry import scale_intrinsics
 from mvg.models.base import MVSModel, check_batch
 from mvg.models.common import stage_loss, uniform_hypotheses, upsample_map
 from mvg.models.costvolume import CostRegNet, geometry_dtype, regress_depth, variance_volume
+from mvg.models.hintbranch import HintBranch
 from mvg.models.layers import ConvBnReLU
-from mvg.modulation import GuidanceConfig, guide_volume
+from mvg.modulation import GuidanceConfig, guide_volume, stage_hint_volume
 
 #: Downscale factor of the feature maps and the cost volume.
 STRIDE = 4
@@ -76,12 +79,15 @@ class MVSNet(MVSModel):
             reg_base_channels: first-level channels of the 3-D U-Net (8).
             loss_stage: ``"1"`` (smooth L1 on the upsampled depth, as the guided-MVS authors
                 trained) or ``"4"`` (on the 1/4-resolution depth, as Yao et al.).
+            hint_branch: hidden channels of a :class:`~mvg.models.hintbranch.HintBranch` (guided
+                models only), 0 = none. Without hints it adds exactly zero.
         """
 
         num_depths: int | None = None
         feature_base_channels: int = 8
         reg_base_channels: int = 8
         loss_stage: str = "1"
+        hint_branch: int = 0
 
         def __post_init__(self) -> None:
             if self.num_depths is not None and int(self.num_depths) < 2:
@@ -93,11 +99,16 @@ class MVSNet(MVSModel):
                 )
             if self.loss_stage not in ("1", "4"):
                 raise ValueError(f"loss_stage: expected '1' or '4', got {self.loss_stage!r}")
+            if int(self.hint_branch) < 0:
+                raise ValueError(f"hint_branch: expected 0 (none) or a channel count >= 1, got {self.hint_branch}")
 
     def __init__(self, config: Config, *, guided: bool = False, guidance: GuidanceConfig | None = None) -> None:
         super().__init__(config, guided=guided, guidance=guidance)
         self.feature = FeatureNet(config.feature_base_channels)
         self.regularizer = CostRegNet(self.feature.out_channels, config.reg_base_channels)
+        if config.hint_branch and not guided:
+            raise ValueError("hint_branch: needs a guided model (the branch reads the hints)")
+        self.hint_branch = HintBranch(int(config.hint_branch)) if config.hint_branch else None
 
     def hypotheses(self, batch: Mapping[str, Any], like: torch.Tensor) -> torch.Tensor:
         """The ``[B, D]`` planes swept: the batch's ``depth_values`` or ``Config.num_depths`` resampled
@@ -121,18 +132,29 @@ class MVSNet(MVSModel):
         features = self.feature(images.flatten(0, 1)).unflatten(0, (b, v))
         intrinsics = scale_intrinsics(batch["intrinsics"].to(planes), 1.0 / STRIDE)
         volume = variance_volume(features, intrinsics, batch["cam_from_world"].to(planes), planes)
+        hints = self.hints(batch)
+        widths = {
+            "interval": (planes[:, -1] - planes[:, 0]) / (planes.shape[1] - 1),
+            "depth_range": (batch["depth_max"] - batch["depth_min"]).to(planes),
+        }
         volume = guide_volume(
             volume,
             planes[:, :, None, None],
-            self.hints(batch),
+            hints,
             config=self.guidance,
             stage=1,
             form="variance",
             inplace=True,  # the volume is ours: no second full-size allocation
-            interval=(planes[:, -1] - planes[:, 0]) / (planes.shape[1] - 1),
-            depth_range=(batch["depth_max"] - batch["depth_min"]).to(planes),
+            **widths,
         )
-        result = regress_depth(self.regularizer(volume), planes)
+        cost = self.regularizer(volume)
+        if self.hint_branch is not None:
+            guide = stage_hint_volume(
+                planes[:, :, None, None], hints, tuple(cost.shape[-2:]), config=self.guidance, stage=1, **widths
+            )
+            if guide is not None:
+                cost = cost + self.hint_branch(guide.to(cost.dtype))
+        result = regress_depth(cost, planes)
         depth = upsample_map(result.depth, (height, width))
         confidence = upsample_map(result.confidence, (height, width))
         return {"depth": depth, "confidence": confidence, "stage_depths": {str(STRIDE): result.depth, "1": depth}}
