@@ -122,7 +122,12 @@ def mean_cloud_metrics(row: Row, scenes: Sequence[Path], keys: Sequence[str] = (
     """Mean over ``scenes`` of :func:`reconstruct`'s cloud metrics (scene units), with the scene count."""
     clouds = [reconstruct(row, scene)["cloud"] for scene in scenes]
     clouds = [c for c in clouds if c is not None]
-    return {"scenes": len(clouds), **{k: sum(c[k] for c in clouds) / max(1, len(clouds)) for k in keys}}
+
+    def mean(k: str) -> float:  # an empty cloud has no accuracy (null): left out of that mean only
+        values = [c[k] for c in clouds if c[k] is not None]
+        return sum(values) / len(values) if values else float("nan")
+
+    return {"scenes": len(clouds), **{k: mean(k) for k in keys}}
 
 
 def export_weights(row: Row, dest: Path) -> Path:

@@ -331,6 +331,13 @@ def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = 
         if colors.shape != points.shape or colors.dtype != np.uint8:
             raise ValueError(f"colors: expected uint8 {list(points.shape)}, got {colors.dtype} {list(colors.shape)}")
         rgba = np.concatenate([colors, np.full((len(colors), 1), 255, np.uint8)], axis=1)
+    if len(points) == 0:  # trimesh cannot export an empty cloud: a header with no vertices
+        properties = ["double x", "double y", "double z"]
+        properties += [] if colors is None else ["uchar red", "uchar green", "uchar blue", "uchar alpha"]
+        header = ["ply", "format binary_little_endian 1.0", "element vertex 0"]
+        header += [f"property {p}" for p in properties] + ["end_header", ""]
+        atomic_write_bytes(path, "\n".join(header).encode("ascii"))
+        return
     cloud = trimesh.PointCloud(points, colors=None if colors is None else rgba)
     atomic_write_bytes(path, cloud.export(file_type="ply"))
 
@@ -348,6 +355,8 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         cloud = trimesh.load(path, file_type="ply", process=False)
     except Exception as exc:  # trimesh raises assorted errors on corrupt files
         raise DataError(path, f"not a readable PLY file: {exc}") from None
+    if isinstance(cloud, trimesh.Scene) and not cloud.geometry:  # a PLY with no vertices
+        return np.zeros((0, 3)), None
     points = np.asarray(cloud.vertices, dtype=np.float64)
     colors = getattr(cloud, "colors", None)
     if colors is None or len(colors) != len(points):

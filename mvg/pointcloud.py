@@ -112,7 +112,8 @@ class CloudMetrics:
     """Accuracy, completeness and overall (in world units), plus inlier fractions.
 
     ``precision`` / ``recall`` / ``fscore`` are the fractions of predicted / reference points
-    nearer than ``threshold`` (NaN when no threshold was given).
+    nearer than ``threshold`` (NaN when no threshold was given); an empty prediction has NaN
+    accuracy and precision but recall and F-score 0.
     """
 
     accuracy: float
@@ -185,8 +186,8 @@ def accuracy_completeness(
     if threshold is not None:
         precision = float((dist_pred < threshold).mean()) if len(dist_pred) else math.nan
         recall = float((dist_ref < threshold).mean()) if len(dist_ref) else math.nan
-        total = precision + recall
-        fscore = 2 * precision * recall / total if total > 0 else 0.0 if total == 0 else math.nan
+        # Either fraction 0 (e.g. an empty prediction: recall 0) gives F = 0, whatever the other.
+        fscore = 0.0 if precision == 0 or recall == 0 else 2 * precision * recall / (precision + recall)
     return CloudMetrics(
         accuracy=accuracy,
         completeness=completeness,

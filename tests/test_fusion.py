@@ -192,3 +192,13 @@ def test_ply_round_trip(tmp_path):
     assert sorted(p.name for p in path.parent.iterdir()) == ["cloud.ply"]
     with pytest.raises(ValueError, match="colors"):
         write_ply(path, pts, colors.astype(np.float32))
+
+
+@pytest.mark.parametrize("with_colors", [False, True])
+def test_an_empty_cloud_round_trips(tmp_path, with_colors):
+    """A fusion that keeps no point (e.g. an untrained network) still writes a valid PLY."""
+    path = tmp_path / "empty.ply"
+    write_ply(path, np.zeros((0, 3)), np.zeros((0, 3), np.uint8) if with_colors else None)
+    assert path.read_bytes().startswith(b"ply\nformat binary_little_endian 1.0\nelement vertex 0\n")
+    points, colors = read_ply(path)
+    assert points.shape == (0, 3) and colors is None

@@ -146,6 +146,12 @@ def test_precision_recall_fscore():
     assert m.fscore == pytest.approx(2 * (2 / 3) / (2 / 3 + 1))
 
 
+def test_an_empty_prediction_scores_zero_recall_and_fscore():
+    m = accuracy_completeness(np.zeros((0, 3)), REF_CLOUD, threshold=3.5)
+    assert m.recall == 0.0 and m.fscore == 0.0 and m.num_pred == 0
+    assert math.isnan(m.accuracy) and math.isnan(m.precision) and m.completeness > 0
+
+
 def test_masks_select_points_but_not_the_trees():
     # the far predicted point is outside the bbox: not averaged, but it still serves as a neighbour
     bbox = (np.array([-1.0, -1, -1]), np.array([2.0, 4, 1]))
