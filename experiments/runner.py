@@ -17,7 +17,7 @@ import shutil
 import subprocess
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -37,6 +37,10 @@ class Row:
     init: str | None = None  # name of the row whose checkpoint initialises this one (fine-tuning)
     threads: int = 1
     extends: str | None = None  # name of a row this one continues exactly (its schedule, longer)
+
+    def continued(self, iters: int, name: str | None = None) -> Row:
+        """This row's run continued exactly to ``iters`` steps, as row ``name`` (``<name>-<iters>``)."""
+        return replace(self, name=name or f"{self.name}-{iters}", iters=iters, extends=self.name)
 
 
 @dataclass(frozen=True)

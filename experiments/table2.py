@@ -20,7 +20,6 @@ Rows (``runner.synth_row`` protocol: synthetic train split, Adam 1e-3, batch 1):
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 
@@ -87,7 +86,7 @@ def rows(iters: int, longer: int = 0) -> list[Row]:
     base = [synth_row(f"t2-guidenet-{guidance}", "guidenet", guidance, iters) for guidance in ("g", "fmvg")]
     if longer <= iters:
         return base
-    return base + [dataclasses.replace(row, name=f"{row.name}-{longer}", iters=longer, extends=row.name) for row in base]
+    return base + [row.continued(longer) for row in base]
 
 
 def report(iters: int, longer: int = 0) -> int:

@@ -64,18 +64,14 @@ def rows(iters: int, longer: int = 0, adapter_longer: int = 0) -> list[Row]:
     ]
     if longer <= iters:
         return base
+    continued = [row.continued(longer, f"t6-{row.name.split('-', 1)[1]}-{longer}") for row in base]
     warm = synth_row(f"t6-{MODEL}-fmvg-robust-warm", MODEL, "fmvg", longer - iters,
                      "--set", f"data.options.hint_augment={AUGMENT_WARM}")
     adapter = synth_row(f"t6-{MODEL}-fmvg-adapter", MODEL, "fmvg", longer - iters,
                         "--set", f"data.options.hint_augment={AUGMENT_ADAPTER}", "--set", "model.options.hint_branch=8",
                         "--set", "train.freeze=[feature, regularizer]")
-    continued = [
-        dataclasses.replace(row, name=f"t6-{row.name.split('-', 1)[1]}-{longer}", iters=longer, extends=row.name)
-        for row in base
-    ]
     adapter = dataclasses.replace(adapter, init=continued[0].name)
-    extra = [dataclasses.replace(adapter, name=f"{adapter.name}-{adapter_longer}", iters=adapter_longer,
-                                 extends=adapter.name)] if adapter_longer > adapter.iters else []
+    extra = [adapter.continued(adapter_longer)] if adapter_longer > adapter.iters else []
     return base + continued + [dataclasses.replace(warm, init=base[0].name), adapter, *extra]
 
 

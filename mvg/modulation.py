@@ -254,6 +254,22 @@ def gaussian_width(
     return config.c * scale
 
 
+def _stage_hints(
+    hints: torch.Tensor | None,
+    size: tuple[int, int],
+    config: GuidanceConfig | None,
+    stage: int,
+    interval: float | torch.Tensor | None,
+    depth_range: float | torch.Tensor | None,
+) -> tuple[torch.Tensor, float | torch.Tensor] | None:
+    """The hints at a stage of ``size`` ``(h, w)`` and the stage's Gaussian width, or None when
+    the stage is not guided."""
+    if hints is None or config is None or not config.guides(stage):
+        return None
+    width = gaussian_width(config, interval=interval, depth_range=depth_range)
+    return downsample_hints(hints, size, config.downsample), width
+
+
 def stage_hint_volume(
     hypotheses: torch.Tensor,
     hints: torch.Tensor | None,
@@ -266,10 +282,10 @@ def stage_hint_volume(
 ) -> torch.Tensor | None:
     """:func:`hint_volume` at a stage of ``size`` ``(h, w)``, with the hints and width that
     :func:`guide_volume` uses there; None when the stage is not guided."""
-    if hints is None or config is None or not config.guides(stage):
+    found = _stage_hints(hints, size, config, stage, interval, depth_range)
+    if found is None:
         return None
-    stage_hints = downsample_hints(hints, size, config.downsample)
-    width = gaussian_width(config, interval=interval, depth_range=depth_range)
+    stage_hints, width = found
     return hint_volume(hypotheses, stage_hints, width=width)
 
 
@@ -300,10 +316,10 @@ def guide_volume(
     Returns:
         The (possibly) modulated volume.
     """
-    if hints is None or config is None or not config.guides(stage):
+    found = _stage_hints(hints, (volume.shape[-2], volume.shape[-1]), config, stage, interval, depth_range)
+    if found is None:
         return volume
-    stage_hints = downsample_hints(hints, tuple(volume.shape[-2:]), config.downsample)
-    width = gaussian_width(config, interval=interval, depth_range=depth_range)
+    stage_hints, width = found
     return modulate_volume(volume, hypotheses, stage_hints, k=config.k, width=width, form=form, inplace=inplace)
 
 
