@@ -17,6 +17,10 @@ Models (MVSNet, the protocol of ``runner.synth_row``, the same steps as Table 1)
   ``longer - iters`` steps with fmvg hints under ``AUGMENT_ADAPTER``. Without hints it *is* the
   unguided model (the branch adds exactly zero and the modulation factor is exactly one);
   ``--adapter-longer N`` also continues it exactly to N branch steps.
+- ``t6-mvsnet-fmvg-copy`` (with ``--longer``): the same frozen unguided model with a trainable copy
+  of its regulariser (``guided_regularizer``: ``R(V) + R'(V_g) - R'(V)``, starting as a copy of
+  ``R``) trained for ``longer - iters`` steps under ``AUGMENT_ADAPTER``; also exactly the unguided
+  model without hints, with the regulariser's full capacity for the hints.
 
 Each is tested on the synthetic test scenes with fmvg hints at densities 0, 0.5, 1, 3 and 10 %,
 with 1 % and 3 % relative noise, and with 5 % outliers (at 3 %). The goal (issue 8, item 5):
@@ -72,7 +76,11 @@ def rows(iters: int, longer: int = 0, adapter_longer: int = 0) -> list[Row]:
                         "--set", "train.freeze=[feature, regularizer]")
     adapter = dataclasses.replace(adapter, init=continued[0].name)
     extra = [adapter.continued(adapter_longer)] if adapter_longer > adapter.iters else []
-    return base + continued + [dataclasses.replace(warm, init=base[0].name), adapter, *extra]
+    copy = synth_row(f"t6-{MODEL}-fmvg-copy", MODEL, "fmvg", longer - iters,
+                     "--set", f"data.options.hint_augment={AUGMENT_ADAPTER}",
+                     "--set", "model.options.guided_regularizer=true", "--set", "train.freeze=[feature, regularizer]")
+    copy = dataclasses.replace(copy, init=continued[0].name)
+    return base + continued + [dataclasses.replace(warm, init=base[0].name), adapter, *extra, copy]
 
 
 #: Conditions also tested on the HoloLens test part (real sensor depth, no fine-tuning).

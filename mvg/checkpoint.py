@@ -161,7 +161,9 @@ def restore_model(
     """Load the checkpoint's weights into ``model``, with a clear error on mismatch.
 
     Strict unless ``allow_missing``: then weights of ``model`` that the checkpoint lacks (e.g. a
-    new hint branch) keep their values and are returned; weights the model lacks still fail.
+    new hint branch) start as the model's ``initialise_new`` sets them (a guided regulariser
+    copies the regulariser) or keep their values, and those left fresh are returned; weights the
+    model lacks still fail.
     """
     net = _unwrap(model)
     spec = checkpoint["model"]
@@ -176,7 +178,8 @@ def restore_model(
             f"{path}: weights do not fit this {spec['name']} configuration "
             f"(missing {result.missing_keys[:3]}, unexpected {result.unexpected_keys[:3]})"
         )
-    return list(result.missing_keys)
+    missing = list(result.missing_keys)
+    return net.initialise_new(missing) if missing and hasattr(net, "initialise_new") else missing
 
 
 def load_model(

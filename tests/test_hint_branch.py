@@ -109,3 +109,78 @@ def test_bad_freeze_settings_name_the_setting(tmp_path) -> None:
         train(tiny_config(scene, tmp_path / "b", freeze=("feature", "regularizer")), progress=False)
     with pytest.raises(ValueError, match="freeze: expected submodule names"):
         TrainConfig(freeze=("",))
+
+
+# --- the guided regulariser: R(V) + R'(V_g) - R'(V) ----------------------------------------------
+
+REG_OPTIONS = {"feature_base_channels": 4, "reg_base_channels": 4}
+
+
+def _copied_from(plain: torch.nn.Module) -> torch.nn.Module:
+    """A guided-regulariser MVSNet initialised from ``plain``'s checkpoint the way ``--init`` does."""
+    from mvg.checkpoint import restore_model
+
+    model = build_model("mvsnet", guided=True, guided_regularizer=True, **REG_OPTIONS)
+    checkpoint = {"model": {"name": "mvsnet"}, "state_dict": plain.state_dict()}
+    assert restore_model(model, checkpoint, allow_missing=True) == []  # nothing left fresh
+    for key, value in model.regularizer.state_dict().items():
+        assert torch.equal(model.guided_regularizer.state_dict()[key], value), key
+    return model.eval()
+
+
+def test_a_guided_regularizer_starts_as_the_unguided_network_fed_the_modulated_volume() -> None:
+    batch = make_batch(2, height=32, width=48, num_depths=16, hint_density=0.08)
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        plain = build_model("mvsnet", guided=True, **REG_OPTIONS).eval()
+    model = _copied_from(plain)
+    with torch.no_grad():
+        # R(V) + R(V_g) - R(V) = R(V_g) up to rounding.
+        torch.testing.assert_close(model(batch)["depth"], plain(batch)["depth"], rtol=1e-4, atol=1e-4)
+        empty = with_hints(batch, torch.zeros_like(batch["hints"]))
+        assert torch.equal(model(empty)["depth"], plain(empty)["depth"])
+
+
+def test_a_guided_regularizer_is_the_unguided_network_to_the_bit_for_samples_without_hints() -> None:
+    batch = make_batch(2, height=32, width=48, num_depths=16, hint_density=0.08)
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        plain = build_model("mvsnet", guided=True, **REG_OPTIONS).eval()
+        model = _copied_from(plain)
+        with torch.no_grad():
+            for p in model.guided_regularizer.parameters():
+                p.add_(torch.randn_like(p) * 0.3)
+    mixed = batch["hints"].clone()
+    mixed[1] = 0.0  # sample 1 has no hint, sample 0 has its hints
+    mixed_batch = with_hints(batch, mixed)
+    for mode in ("eval", "train"):  # in train mode BatchNorm mixes the samples: the mask must hold
+        model.train(mode == "train")
+        plain.train(mode == "train")
+        with torch.no_grad():
+            got, want = model(mixed_batch)["depth"], plain(with_hints(batch, torch.zeros_like(mixed)))["depth"]
+            assert torch.equal(got[1], want[1]), mode
+            assert not torch.allclose(got[0], want[0]), mode
+    with pytest.raises(ValueError, match="guided_regularizer: needs a guided model"):
+        build_model("mvsnet", guided=False, guided_regularizer=True)
+
+
+def test_a_guided_regularizer_trained_on_a_frozen_unguided_network_leaves_it_exactly_as_it_was(tmp_path) -> None:
+    from mvg.checkpoint import load_checkpoint
+    from mvg.train import train
+
+    scene = make_tiny_scene(tmp_path / "scene")
+    base = train(tiny_config(scene, tmp_path / "base", guidance="none", iters=2), progress=False)
+    cfg = tiny_config(scene, tmp_path / "copy", iters=3, freeze=("feature", "regularizer"))
+    cfg = dataclasses.replace(cfg, model=ModelConfig(name="mvsnet", options={**TINY_OPTIONS, "guided_regularizer": True}))
+    trained = train(cfg, init=base.checkpoint, progress=False)
+    before, after = load_checkpoint(base.checkpoint)["state_dict"], load_checkpoint(trained.checkpoint)["state_dict"]
+    for key, value in before.items():
+        assert torch.equal(after[key], value), key
+    # The copy started as the regulariser and has moved away from it.
+    moved = [k for k, v in before.items() if k.startswith("regularizer.") and v.is_floating_point()
+             and not torch.equal(after["guided_" + k], v)]  # fmt: skip
+    assert moved
+    assert len(load_checkpoint(trained.checkpoint)["optimizer"]["state"]) == len(
+        [p for p in load_checkpoint(base.checkpoint)["state_dict"] if p.startswith("regularizer.") and "running" not in p
+         and "num_batches" not in p]
+    )  # fmt: skip

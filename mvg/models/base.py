@@ -78,6 +78,11 @@ class MVSModel(nn.Module, abc.ABC):
         # Only finite, positive depths are hints (the core's convention); inf/NaN become "no hint".
         return torch.where(torch.isfinite(hints) & (hints > 0), hints, torch.zeros_like(hints))
 
+    def initialise_new(self, missing: list[str]) -> list[str]:
+        """After loading a checkpoint that lacks the weights ``missing`` (their names), give those
+        that start from loaded ones their values; return the names left at their fresh values."""
+        return missing
+
     def config_dict(self) -> dict[str, Any]:
         """Everything :func:`mvg.models.build_model` needs to rebuild this model."""
         return {

@@ -4,9 +4,17 @@ A stride-4 2-D feature network (8-16-32 channels), one variance volume over the 
 ``depth_values`` at 1/4 resolution, a 3-D U-Net regulariser, ``softmax(-cost)`` and soft-argmin
 depth, photometric confidence, and a bilinear x4 upsampling of depth and confidence to the input
 resolution (no refinement network, as trained by the guided-MVS authors). The guided variant
-modulates the volume (its only stage, index 1) before regularisation, and with
-``Config.hint_branch`` also adds a :class:`~mvg.models.hintbranch.HintBranch` residual to the
-regularised cost.
+modulates the volume (its only stage, index 1) before regularisation. Two options give a guided
+network that is exactly the unguided one when the hints are missing (trained on top of a frozen
+unguided network, see ``train.freeze``):
+
+- ``Config.hint_branch`` adds a :class:`~mvg.models.hintbranch.HintBranch` residual, computed from
+  the hints alone, to the regularised cost;
+- ``Config.guided_regularizer`` regularises the *unmodulated* volume with the (unguided)
+  regulariser ``R`` and adds what a trainable copy ``R'`` of it changes between the modulated and
+  the unmodulated volume: ``R(V) + R'(V_g) - R'(V)``. Without hints ``V_g = V`` and the residual
+  is skipped; with ``R'`` starting as a copy of ``R`` (``--init`` from an unguided checkpoint
+  copies it) the network starts as ``R(V_g)``, the unguided network fed the modulated volume.
 """
 
 from __future__ import annotations
@@ -81,6 +89,8 @@ class MVSNet(MVSModel):
                 trained) or ``"4"`` (on the 1/4-resolution depth, as Yao et al.).
             hint_branch: hidden channels of a :class:`~mvg.models.hintbranch.HintBranch` (guided
                 models only), 0 = none. Without hints it adds exactly zero.
+            guided_regularizer: add the residual of a trainable copy of the regulariser between
+                the modulated and the unmodulated volume (guided models only; see the module).
         """
 
         num_depths: int | None = None
@@ -88,6 +98,7 @@ class MVSNet(MVSModel):
         reg_base_channels: int = 8
         loss_stage: str = "1"
         hint_branch: int = 0
+        guided_regularizer: bool = False
 
         def __post_init__(self) -> None:
             if self.num_depths is not None and int(self.num_depths) < 2:
@@ -109,6 +120,22 @@ class MVSNet(MVSModel):
         if config.hint_branch and not guided:
             raise ValueError("hint_branch: needs a guided model (the branch reads the hints)")
         self.hint_branch = HintBranch(int(config.hint_branch)) if config.hint_branch else None
+        if config.guided_regularizer and not guided:
+            raise ValueError("guided_regularizer: needs a guided model (the copy reads the modulated volume)")
+        self.guided_regularizer = (
+            CostRegNet(self.feature.out_channels, config.reg_base_channels) if config.guided_regularizer else None
+        )
+
+    def initialise_new(self, missing: list[str]) -> list[str]:
+        """A guided regulariser that a checkpoint lacks starts as a copy of its regulariser."""
+        prefix = "guided_regularizer."
+        if self.guided_regularizer is None:
+            return missing
+        # Only a copy the checkpoint lacks entirely (BatchNorm never reports its step counter missing).
+        if not {prefix + name for name, _ in self.guided_regularizer.named_parameters()} <= set(missing):
+            return missing
+        self.guided_regularizer.load_state_dict(self.regularizer.state_dict())
+        return [k for k in missing if not k.startswith(prefix)]
 
     def hypotheses(self, batch: Mapping[str, Any], like: torch.Tensor) -> torch.Tensor:
         """The ``[B, D]`` planes swept: the batch's ``depth_values`` or ``Config.num_depths`` resampled
@@ -137,17 +164,14 @@ class MVSNet(MVSModel):
             "interval": (planes[:, -1] - planes[:, 0]) / (planes.shape[1] - 1),
             "depth_range": (batch["depth_max"] - batch["depth_min"]).to(planes),
         }
-        volume = guide_volume(
-            volume,
-            planes[:, :, None, None],
-            hints,
-            config=self.guidance,
-            stage=1,
-            form="variance",
-            inplace=True,  # the volume is ours: no second full-size allocation
-            **widths,
-        )
-        cost = self.regularizer(volume)
+        if self.guided_regularizer is None:
+            # The volume is ours: modulated in place, no second full-size allocation.
+            cost = self.regularizer(self._modulated(volume, planes, hints, widths, inplace=True))
+        else:
+            cost = self.regularizer(volume)
+            residual = self._guided_residual(volume, planes, hints, widths)
+            if residual is not None:
+                cost = cost + residual
         if self.hint_branch is not None:
             guide = stage_hint_volume(
                 planes[:, :, None, None], hints, tuple(cost.shape[-2:]), config=self.guidance, stage=1, **widths
@@ -158,6 +182,29 @@ class MVSNet(MVSModel):
         depth = upsample_map(result.depth, (height, width))
         confidence = upsample_map(result.confidence, (height, width))
         return {"depth": depth, "confidence": confidence, "stage_depths": {str(STRIDE): result.depth, "1": depth}}
+
+    def _modulated(
+        self, volume: torch.Tensor, planes: torch.Tensor, hints: torch.Tensor | None, widths: dict, *, inplace: bool
+    ) -> torch.Tensor:
+        """The ``[B, C, D, h, w]`` volume modulated by the hints (``volume`` itself when unguided)."""
+        return guide_volume(
+            volume, planes[:, :, None, None], hints, config=self.guidance, stage=1, form="variance", inplace=inplace,
+            **widths,
+        )  # fmt: skip
+
+    def _guided_residual(
+        self, volume: torch.Tensor, planes: torch.Tensor, hints: torch.Tensor | None, widths: dict
+    ) -> torch.Tensor | None:
+        """``R'(V_g) - R'(V)`` (``[B, D, h, w]``), zero for the samples without a hint; None when no
+        sample has one."""
+        if hints is None:
+            return None
+        has_hints = (hints > 0).flatten(1).any(1)
+        guided = self._modulated(volume, planes, hints, widths, inplace=False)
+        if guided is volume or not bool(has_hints.any()):
+            return None
+        residual = self.guided_regularizer(guided) - self.guided_regularizer(volume)
+        return residual * has_hints.to(residual.dtype)[:, None, None, None]
 
     def loss(self, outputs: Mapping[str, Any], batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         """Smooth L1 on valid GT at ``Config.loss_stage``."""
