@@ -12,16 +12,18 @@ Rows (``runner.synth_row`` protocol: synthetic train split, Adam 1e-3, batch 1):
 - for comparison, Table 1's ``t1-mvsnet-fmvg`` and Table 4's ``t4-cas_mvsnet-fmvg`` (run those
   scripts first; their rows are read from the cache).
 
-- with ``--longer N``: ``t2-guidenet-{g,fmvg}-N``, the same runs continued exactly to N steps
-  (GuideNet is the cheapest network to train, about 0.3 s per step).
+- with ``--longer N [M ...]``: ``t2-guidenet-{g,fmvg}-N``, the same runs continued exactly to N
+  steps (then from there to M...; GuideNet is the cheapest network to train, about 0.3 s per step).
 
-    python experiments/table2.py [--iters 600] [--longer 2000] [--report-only]
+    python experiments/table2.py [--iters 600] [--longer 1500 4500] [--report-only]
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
+from collections.abc import Sequence
 
 import numpy as np
 from runner import RESULTS, Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
@@ -81,22 +83,28 @@ def interpolation_tests(test_root: str, guidance: str = "fmvg") -> dict[str, Dat
     }
 
 
-def rows(iters: int, longer: int = 0) -> list[Row]:
-    """The GuideNet rows, and with ``longer`` > ``iters`` each of them continued to ``longer`` steps."""
-    base = [synth_row(f"t2-guidenet-{guidance}", "guidenet", guidance, iters) for guidance in ("g", "fmvg")]
-    if longer <= iters:
-        return base
-    return base + [row.continued(longer) for row in base]
+def rows(iters: int, longer: Sequence[int] = ()) -> list[Row]:
+    """The GuideNet rows, and each of them continued to every step count of ``longer`` above
+    ``iters`` (in increasing order, each run continuing the one before)."""
+    out = []
+    for guidance in ("g", "fmvg"):
+        row = synth_row(f"t2-guidenet-{guidance}", "guidenet", guidance, iters)
+        out.append(row)
+        for steps in sorted(n for n in set(longer) if n > iters):
+            row = dataclasses.replace(row.continued(steps), name=f"t2-guidenet-{guidance}-{steps}")
+            out.append(row)
+    return out
 
 
-def report(iters: int, longer: int = 0) -> int:
+def report(iters: int, longer: Sequence[int] = ()) -> int:
     names = ["t2-interp-g", "t2-interp-mvg", "t2-interp-fmvg", *(row.name for row in rows(iters, longer)), *COMPARED]
     return publish("Table 2: guided depth completion vs guided MVS (synthetic training)", names, TESTS)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = experiment_parser(__doc__, 600)
-    parser.add_argument("--longer", type=int, default=0, help="also continue the GuideNet rows to this many steps")
+    parser.add_argument("--longer", type=int, nargs="+", default=[],
+                        help="also continue the GuideNet rows to these step counts (each from the one before)")
     args = parser.parse_args(argv)
     configure_logging()
     if args.report_only:

@@ -13,6 +13,9 @@ Usage::
 
     python experiments/table4.py [--models cas_mvsnet ...] [--iters 1500] [--finetune-iters 300]
 
+MVSNet's Table 4 rows are Table 1's ``t1-mvsnet-{none,fmvg}`` (the same protocol, so the same
+runs); its Table 5b rows fine-tune those.
+
 Rows are resumable (see experiments/runner.py). The CAS-MVSNet rows feed the shipped checkpoints
 ``checkpoints/cas_mvsnet-{none,fmvg}.pt`` (fine-tuned) and ``mvg/checkpoints/demo-{none,fmvg}.pt``
 (synthetic only).
@@ -28,10 +31,19 @@ from runner import hololens_test, markdown_table, mean_cloud_metrics, split_scen
 from runner import train, write_results_section
 
 
+#: Networks whose Table 4 rows are another table's runs of the same protocol: model -> row prefix.
+SHARED_ROWS = {"mvsnet": "t1"}
+
+
+def base_name(model: str, guidance: str) -> str:
+    """The name of ``model``'s Table 4 row trained with ``guidance``."""
+    return f"{SHARED_ROWS.get(model, 't4')}-{model}-{guidance}"
+
+
 def rows(model: str, guidances: list[str], iters: int, finetune_iters: int, finetune_root: str) -> list[Row]:
     out = []
     for guidance in guidances:
-        base = synth_row(f"t4-{model}-{guidance}", model, guidance, iters)
+        base = synth_row(base_name(model, guidance), model, guidance, iters)
         tune = Row(
             f"t5b-{model}-{guidance}",
             ("--model", model, "--guidance", guidance, "--data", finetune_root, "--layout", "rgbd",
@@ -53,6 +65,8 @@ def report() -> int:
     table = []
     # t2-interp-fmvg: the fmvg hints interpolated, no network (experiments/table2.py), the floor.
     paths = sorted(RESULTS.glob("t2-interp-fmvg__*.json"))
+    shared = [base_name(m, g) for m in SHARED_ROWS for g in ("none", "fmvg")]
+    paths += sorted(p for name in shared for p in RESULTS.glob(f"{name}__*-test.json"))
     for path in paths + sorted(RESULTS.glob("t4-*__*.json")) + sorted(RESULTS.glob("t5b-*__*.json")):
         row, test = path.stem.split("__")
         metrics = json.loads(path.read_text())
@@ -62,6 +76,7 @@ def report() -> int:
         return 1
     body = markdown_table(["row", "test", "images", *METRICS], table)
     clouds = sorted((RESULTS / "clouds").glob("t4-*__*.json")) if (RESULTS / "clouds").is_dir() else []
+    clouds += [p for name in shared for p in sorted((RESULTS / "clouds").glob(f"{name}__*.json"))]
     names = sorted({path.stem.split("__")[0] for path in clouds})
     if names:
         scenes = split_scenes(synth_data(), "test")
@@ -94,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
             tests = [test] if row.name.startswith("t5b") else [synth_test(), test]
             for t in tests:
                 evaluate(row, t)
-            if row.name.startswith("t4"):
+            if not row.name.startswith("t5b"):
                 mean_cloud_metrics(row, split_scenes(synth_data(), "test"))
         if model == "cas_mvsnet" and not args.train_only:
             for guidance in args.guidance:

@@ -20,14 +20,19 @@ Models (MVSNet, the protocol of ``runner.synth_row``, the same steps as Table 1)
 - ``t6-mvsnet-fmvg-copy`` (with ``--longer``): the same frozen unguided model with a trainable copy
   of its regulariser (``guided_regularizer``: ``R(V) + R'(V_g) - R'(V)``, starting as a copy of
   ``R``) trained for ``longer - iters`` steps under ``AUGMENT_ADAPTER``; also exactly the unguided
-  model without hints, with the regulariser's full capacity for the hints.
+  model without hints, with the regulariser's full capacity for the hints; ``--copy-longer N``
+  continues it exactly to N steps.
+- ``t6-mvsnet-fmvg-copy-features`` (with ``--longer``): the same with a trainable copy of the
+  feature network too (``guided_features``: ``R(V) + R'(V'_g) - R'(V')``, ``V'`` from the copied
+  features); ``--copy-longer`` continues it as well.
 
 Each is tested on the synthetic test scenes with fmvg hints at densities 0, 0.5, 1, 3 and 10 %,
 with 1 % and 3 % relative noise, and with 5 % outliers (at 3 %). The goal (issue 8, item 5):
 with no hints the robust model within 5 % of the unguided one, at 3 % at least as good as the
 fixed-density model.
 
-    python experiments/table6.py [--iters 600] [--longer 900] [--adapter-longer 600] [--report-only]
+    python experiments/table6.py [--iters 600] [--longer 900] [--adapter-longer 600]
+        [--copy-longer 900] [--report-only]
 """
 
 from __future__ import annotations
@@ -58,7 +63,7 @@ CONDITIONS = {
 }
 
 
-def rows(iters: int, longer: int = 0, adapter_longer: int = 0) -> list[Row]:
+def rows(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int = 0) -> list[Row]:
     """The three models; with ``longer`` > ``iters`` also each of them continued to ``longer`` steps
     (rows ``t6-<model>-<longer>``, the same runs resumed exactly, in their own folders)."""
     base = [
@@ -80,7 +85,13 @@ def rows(iters: int, longer: int = 0, adapter_longer: int = 0) -> list[Row]:
                      "--set", f"data.options.hint_augment={AUGMENT_ADAPTER}",
                      "--set", "model.options.guided_regularizer=true", "--set", "train.freeze=[feature, regularizer]")
     copy = dataclasses.replace(copy, init=continued[0].name)
-    return base + continued + [dataclasses.replace(warm, init=base[0].name), adapter, *extra, copy]
+    copy_features = dataclasses.replace(
+        copy, name=f"{copy.name}-features",
+        train_args=(*copy.train_args, "--set", "model.options.guided_features=true"),
+    )  # fmt: skip
+    for row in (copy, copy_features):
+        extra += [row] + ([row.continued(copy_longer)] if copy_longer > row.iters else [])
+    return base + continued + [dataclasses.replace(warm, init=base[0].name), adapter, *extra]
 
 
 #: Conditions also tested on the HoloLens test part (real sensor depth, no fine-tuning).
@@ -96,8 +107,8 @@ def test_names() -> list[str]:
     return [f"synth-{c}" for c in CONDITIONS] + [f"hololens-{c}" for c in HOLOLENS_CONDITIONS]
 
 
-def report(iters: int, longer: int = 0, adapter_longer: int = 0) -> int:
-    names = [row.name for row in rows(iters, longer, adapter_longer)]
+def report(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int = 0) -> int:
+    names = [row.name for row in rows(iters, longer, adapter_longer, copy_longer)]
     return publish("Table 6: hint density, noise and outliers at test time (synthetic test scenes)", names, test_names())
 
 
@@ -106,12 +117,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--longer", type=int, default=0, help="also continue every model to this many steps")
     parser.add_argument("--adapter-longer", type=int, default=0,
                         help="also continue the hint-branch row to this many (branch) steps")
+    parser.add_argument("--copy-longer", type=int, default=0,
+                        help="also continue the guided-regulariser row to this many steps")
     args = parser.parse_args(argv)
     configure_logging()
     if args.report_only:
-        return report(args.iters, args.longer, args.adapter_longer)
+        return report(args.iters, args.longer, args.adapter_longer, args.copy_longer)
     _, test_root = hololens_parts(0.6)
-    for row in rows(args.iters, args.longer, args.adapter_longer):
+    for row in rows(args.iters, args.longer, args.adapter_longer, args.copy_longer):
         train(row)
         for condition, extra in CONDITIONS.items():
             # The unguided model ignores hints: one evaluation stands for every condition.
@@ -120,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
             evaluate(row, synth_test("--guidance", "fmvg", *extra, name=f"synth-{condition}"))
             if condition in HOLOLENS_CONDITIONS:
                 evaluate(row, hololens_test(test_root, "--guidance", "fmvg", *extra, name=f"hololens-{condition}"))
-    return report(args.iters, args.longer, args.adapter_longer)
+    return report(args.iters, args.longer, args.adapter_longer, args.copy_longer)
 
 
 if __name__ == "__main__":

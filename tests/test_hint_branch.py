@@ -116,24 +116,39 @@ def test_bad_freeze_settings_name_the_setting(tmp_path) -> None:
 REG_OPTIONS = {"feature_base_channels": 4, "reg_base_channels": 4}
 
 
-def _copied_from(plain: torch.nn.Module) -> torch.nn.Module:
-    """A guided-regulariser MVSNet initialised from ``plain``'s checkpoint the way ``--init`` does."""
+def _copied_from(plain: torch.nn.Module, features: bool) -> torch.nn.Module:
+    """A guided-regulariser MVSNet (with guided features if ``features``) initialised from
+    ``plain``'s checkpoint the way ``--init`` does."""
     from mvg.checkpoint import restore_model
 
-    model = build_model("mvsnet", guided=True, guided_regularizer=True, **REG_OPTIONS)
+    model = build_model("mvsnet", guided=True, guided_regularizer=True, guided_features=features, **REG_OPTIONS)
     checkpoint = {"model": {"name": "mvsnet"}, "state_dict": plain.state_dict()}
     assert restore_model(model, checkpoint, allow_missing=True) == []  # nothing left fresh
-    for key, value in model.regularizer.state_dict().items():
-        assert torch.equal(model.guided_regularizer.state_dict()[key], value), key
+    pairs = [("regularizer", "guided_regularizer")] + ([("feature", "guided_feature")] if features else [])
+    for source, copy in pairs:
+        for key, value in getattr(model, source).state_dict().items():
+            assert torch.equal(getattr(model, copy).state_dict()[key], value), key
     return model.eval()
 
 
-def test_a_guided_regularizer_starts_as_the_unguided_network_fed_the_modulated_volume() -> None:
+def _plain_and_copied(features: bool, perturb: float = 0.0) -> tuple[dict, torch.nn.Module, torch.nn.Module]:
+    """A batch with hints, a seeded guided MVSNet and the guided-regulariser one initialised from
+    it, its copies' weights moved by ``perturb`` standard deviations."""
     batch = make_batch(2, height=32, width=48, num_depths=16, hint_density=0.08)
     with torch.random.fork_rng():
         torch.manual_seed(0)
         plain = build_model("mvsnet", guided=True, **REG_OPTIONS).eval()
-    model = _copied_from(plain)
+        model = _copied_from(plain, features)
+        copies = [model.guided_regularizer] + ([model.guided_feature] if features else [])
+        with torch.no_grad():
+            for p in (p for copy in copies for p in copy.parameters()):
+                p.add_(torch.randn_like(p) * perturb)
+    return batch, plain, model
+
+
+@pytest.mark.parametrize("features", [False, True], ids=["regularizer", "features"])
+def test_a_guided_regularizer_starts_as_the_unguided_network_fed_the_modulated_volume(features) -> None:
+    batch, plain, model = _plain_and_copied(features)
     with torch.no_grad():
         # R(V) + R(V_g) - R(V) = R(V_g) up to rounding.
         torch.testing.assert_close(model(batch)["depth"], plain(batch)["depth"], rtol=1e-4, atol=1e-4)
@@ -141,15 +156,9 @@ def test_a_guided_regularizer_starts_as_the_unguided_network_fed_the_modulated_v
         assert torch.equal(model(empty)["depth"], plain(empty)["depth"])
 
 
-def test_a_guided_regularizer_is_the_unguided_network_to_the_bit_for_samples_without_hints() -> None:
-    batch = make_batch(2, height=32, width=48, num_depths=16, hint_density=0.08)
-    with torch.random.fork_rng():
-        torch.manual_seed(0)
-        plain = build_model("mvsnet", guided=True, **REG_OPTIONS).eval()
-        model = _copied_from(plain)
-        with torch.no_grad():
-            for p in model.guided_regularizer.parameters():
-                p.add_(torch.randn_like(p) * 0.3)
+@pytest.mark.parametrize("features", [False, True], ids=["regularizer", "features"])
+def test_a_guided_regularizer_is_the_unguided_network_to_the_bit_for_samples_without_hints(features) -> None:
+    batch, plain, model = _plain_and_copied(features, perturb=0.3)
     mixed = batch["hints"].clone()
     mixed[1] = 0.0  # sample 1 has no hint, sample 0 has its hints
     mixed_batch = with_hints(batch, mixed)
@@ -162,6 +171,8 @@ def test_a_guided_regularizer_is_the_unguided_network_to_the_bit_for_samples_wit
             assert not torch.allclose(got[0], want[0]), mode
     with pytest.raises(ValueError, match="guided_regularizer: needs a guided model"):
         build_model("mvsnet", guided=False, guided_regularizer=True)
+    with pytest.raises(ValueError, match="guided_features: needs guided_regularizer"):
+        build_model("mvsnet", guided=True, guided_features=True)
 
 
 def test_a_guided_regularizer_trained_on_a_frozen_unguided_network_leaves_it_exactly_as_it_was(tmp_path) -> None:

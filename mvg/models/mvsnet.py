@@ -15,6 +15,9 @@ unguided network, see ``train.freeze``):
   the unmodulated volume: ``R(V) + R'(V_g) - R'(V)``. Without hints ``V_g = V`` and the residual
   is skipped; with ``R'`` starting as a copy of ``R`` (``--init`` from an unguided checkpoint
   copies it) the network starts as ``R(V_g)``, the unguided network fed the modulated volume.
+  ``Config.guided_features`` also gives the residual its own copy ``F'`` of the feature network:
+  ``R(V) + R'(V'_g) - R'(V')`` with ``V'`` built from ``F'`` features, still exactly ``R(V)``
+  without hints.
 """
 
 from __future__ import annotations
@@ -91,6 +94,8 @@ class MVSNet(MVSModel):
                 models only), 0 = none. Without hints it adds exactly zero.
             guided_regularizer: add the residual of a trainable copy of the regulariser between
                 the modulated and the unmodulated volume (guided models only; see the module).
+            guided_features: with ``guided_regularizer``, build that residual's volumes from a
+                trainable copy of the feature network.
         """
 
         num_depths: int | None = None
@@ -99,6 +104,7 @@ class MVSNet(MVSModel):
         loss_stage: str = "1"
         hint_branch: int = 0
         guided_regularizer: bool = False
+        guided_features: bool = False
 
         def __post_init__(self) -> None:
             if self.num_depths is not None and int(self.num_depths) < 2:
@@ -112,6 +118,8 @@ class MVSNet(MVSModel):
                 raise ValueError(f"loss_stage: expected '1' or '4', got {self.loss_stage!r}")
             if int(self.hint_branch) < 0:
                 raise ValueError(f"hint_branch: expected 0 (none) or a channel count >= 1, got {self.hint_branch}")
+            if self.guided_features and not self.guided_regularizer:
+                raise ValueError("guided_features: needs guided_regularizer (the copied features feed its residual)")
 
     def __init__(self, config: Config, *, guided: bool = False, guidance: GuidanceConfig | None = None) -> None:
         super().__init__(config, guided=guided, guidance=guidance)
@@ -125,17 +133,20 @@ class MVSNet(MVSModel):
         self.guided_regularizer = (
             CostRegNet(self.feature.out_channels, config.reg_base_channels) if config.guided_regularizer else None
         )
+        self.guided_feature = FeatureNet(config.feature_base_channels) if config.guided_features else None
 
     def initialise_new(self, missing: list[str]) -> list[str]:
-        """A guided regulariser that a checkpoint lacks starts as a copy of its regulariser."""
-        prefix = "guided_regularizer."
-        if self.guided_regularizer is None:
-            return missing
-        # Only a copy the checkpoint lacks entirely (BatchNorm never reports its step counter missing).
-        if not {prefix + name for name, _ in self.guided_regularizer.named_parameters()} <= set(missing):
-            return missing
-        self.guided_regularizer.load_state_dict(self.regularizer.state_dict())
-        return [k for k in missing if not k.startswith(prefix)]
+        """A guided regulariser (guided feature network) that a checkpoint lacks starts as a copy
+        of its regulariser (feature network)."""
+        copies = {"guided_regularizer": self.regularizer, "guided_feature": self.feature}
+        for name, source in copies.items():
+            copy, prefix = getattr(self, name), name + "."
+            # Only a copy the checkpoint lacks entirely (BatchNorm never reports its step counter missing).
+            if copy is None or not {prefix + k for k, _ in copy.named_parameters()} <= set(missing):
+                continue
+            copy.load_state_dict(source.state_dict())
+            missing = [k for k in missing if not k.startswith(prefix)]
+        return missing
 
     def hypotheses(self, batch: Mapping[str, Any], like: torch.Tensor) -> torch.Tensor:
         """The ``[B, D]`` planes swept: the batch's ``depth_values`` or ``Config.num_depths`` resampled
@@ -156,9 +167,9 @@ class MVSNet(MVSModel):
         b, v, height, width = check_batch(batch, multiple_of=STRIDE)
         images = batch["images"]
         planes = self.hypotheses(batch, images)
-        features = self.feature(images.flatten(0, 1)).unflatten(0, (b, v))
         intrinsics = scale_intrinsics(batch["intrinsics"].to(planes), 1.0 / STRIDE)
-        volume = variance_volume(features, intrinsics, batch["cam_from_world"].to(planes), planes)
+        cameras = (intrinsics, batch["cam_from_world"].to(planes))
+        volume = self._volume(self.feature, images, cameras, planes)
         hints = self.hints(batch)
         widths = {
             "interval": (planes[:, -1] - planes[:, 0]) / (planes.shape[1] - 1),
@@ -169,7 +180,7 @@ class MVSNet(MVSModel):
             cost = self.regularizer(self._modulated(volume, planes, hints, widths, inplace=True))
         else:
             cost = self.regularizer(volume)
-            residual = self._guided_residual(volume, planes, hints, widths)
+            residual = self._guided_residual(volume, planes, hints, widths, images, cameras)
             if residual is not None:
                 cost = cost + residual
         if self.hint_branch is not None:
@@ -183,6 +194,16 @@ class MVSNet(MVSModel):
         confidence = upsample_map(result.confidence, (height, width))
         return {"depth": depth, "confidence": confidence, "stage_depths": {str(STRIDE): result.depth, "1": depth}}
 
+    @staticmethod
+    def _volume(
+        feature: nn.Module, images: torch.Tensor, cameras: tuple[torch.Tensor, torch.Tensor], planes: torch.Tensor
+    ) -> torch.Tensor:
+        """The ``[B, C, D, h, w]`` variance volume of ``feature``'s maps of the ``[B, V, 3, H, W]``
+        images, with ``cameras`` the 1/4-resolution intrinsics and the poses."""
+        b, v = images.shape[:2]
+        features = feature(images.flatten(0, 1)).unflatten(0, (b, v))
+        return variance_volume(features, *cameras, planes)
+
     def _modulated(
         self, volume: torch.Tensor, planes: torch.Tensor, hints: torch.Tensor | None, widths: dict, *, inplace: bool
     ) -> torch.Tensor:
@@ -193,16 +214,24 @@ class MVSNet(MVSModel):
         )  # fmt: skip
 
     def _guided_residual(
-        self, volume: torch.Tensor, planes: torch.Tensor, hints: torch.Tensor | None, widths: dict
+        self,
+        volume: torch.Tensor,
+        planes: torch.Tensor,
+        hints: torch.Tensor | None,
+        widths: dict,
+        images: torch.Tensor,
+        cameras: tuple[torch.Tensor, torch.Tensor],
     ) -> torch.Tensor | None:
-        """``R'(V_g) - R'(V)`` (``[B, D, h, w]``), zero for the samples without a hint; None when no
-        sample has one."""
-        if hints is None:
+        """``R'(V_g) - R'(V)`` (``[B, D, h, w]``; ``V`` from ``F'`` with ``guided_features``), zero
+        for the samples without a hint; None when no sample has one."""
+        if hints is None or self.guidance is None or not self.guidance.guides(1):
             return None
         has_hints = (hints > 0).flatten(1).any(1)
-        guided = self._modulated(volume, planes, hints, widths, inplace=False)
-        if guided is volume or not bool(has_hints.any()):
+        if not bool(has_hints.any()):
             return None
+        if self.guided_feature is not None:
+            volume = self._volume(self.guided_feature, images, cameras, planes)
+        guided = self._modulated(volume, planes, hints, widths, inplace=False)
         residual = self.guided_regularizer(guided) - self.guided_regularizer(volume)
         return residual * has_hints.to(residual.dtype)[:, None, None, None]
 
