@@ -24,7 +24,9 @@ Models (MVSNet, the protocol of ``runner.synth_row``, the same steps as Table 1)
   continues it exactly to N steps.
 - ``t6-mvsnet-fmvg-copy-features`` (with ``--longer``): the same with a trainable copy of the
   feature network too (``guided_features``: ``R(V) + R'(V'_g) - R'(V')``, ``V'`` from the copied
-  features); ``--copy-longer`` continues it as well.
+  features).
+- ``t6-mvsnet-fmvg-copy-fixed`` (with ``--longer``): the guided-regulariser row trained at the fixed
+  3 % without augmentation, to separate what the augmentation costs at 3 % from the design.
 
 Each is tested on the synthetic test scenes with fmvg hints at densities 0, 0.5, 1, 3 and 10 %,
 with 1 % and 3 % relative noise, and with 5 % outliers (at 3 %). The goal (issue 8, item 5):
@@ -38,9 +40,10 @@ fixed-density model.
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 
-from runner import Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
+from runner import RESULTS, Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
 from runner import synth_row, synth_test, train
 
 MODEL = "mvsnet"
@@ -81,16 +84,19 @@ def rows(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int 
                         "--set", "train.freeze=[feature, regularizer]")
     adapter = dataclasses.replace(adapter, init=continued[0].name)
     extra = [adapter.continued(adapter_longer)] if adapter_longer > adapter.iters else []
+    copy_args = ("--set", "model.options.guided_regularizer=true", "--set", "train.freeze=[feature, regularizer]")
     copy = synth_row(f"t6-{MODEL}-fmvg-copy", MODEL, "fmvg", longer - iters,
-                     "--set", f"data.options.hint_augment={AUGMENT_ADAPTER}",
-                     "--set", "model.options.guided_regularizer=true", "--set", "train.freeze=[feature, regularizer]")
+                     "--set", f"data.options.hint_augment={AUGMENT_ADAPTER}", *copy_args)
     copy = dataclasses.replace(copy, init=continued[0].name)
+    # The same at the fixed training density (no augmentation): what the augmentation costs at 3 %.
+    copy_fixed = synth_row(f"{copy.name}-fixed", MODEL, "fmvg", longer - iters, *copy_args)
+    copy_fixed = dataclasses.replace(copy_fixed, init=continued[0].name)
     copy_features = dataclasses.replace(
         copy, name=f"{copy.name}-features",
         train_args=(*copy.train_args, "--set", "model.options.guided_features=true"),
     )  # fmt: skip
-    for row in (copy, copy_features):
-        extra += [row] + ([row.continued(copy_longer)] if copy_longer > row.iters else [])
+    extra += [copy] + ([copy.continued(copy_longer)] if copy_longer > copy.iters else [])
+    extra += [copy_features, copy_fixed]
     return base + continued + [dataclasses.replace(warm, init=base[0].name), adapter, *extra]
 
 
@@ -107,9 +113,30 @@ def test_names() -> list[str]:
     return [f"synth-{c}" for c in CONDITIONS] + [f"hololens-{c}" for c in HOLOLENS_CONDITIONS]
 
 
+def summary(table_rows: list[Row]) -> str:
+    """A markdown table of ``err_rel_0.02`` with a column per test condition and a row per model
+    (an unguided model's one evaluation stands for every condition); missing results are blank."""
+    tests = test_names()
+    lines = ["| row | " + " | ".join(tests) + " |", "|---|" + "---|" * len(tests)]
+    for row in table_rows:
+        cells = []
+        for test in tests:
+            if _guidance(row) == "none":  # evaluated once, at the default condition
+                test = test.rsplit("-", 1)[0] + "-d0.03" if test.startswith("hololens") else "synth-d0.03"
+            path = RESULTS / f"{row.name}__{test}.json"
+            cells.append(f"{json.loads(path.read_text())['err_rel_0.02']:.3f}" if path.is_file() else "")
+        if any(cells):
+            lines.append(f"| {row.name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def report(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int = 0) -> int:
-    names = [row.name for row in rows(iters, longer, adapter_longer, copy_longer)]
-    return publish("Table 6: hint density, noise and outliers at test time (synthetic test scenes)", names, test_names())
+    table_rows = rows(iters, longer, adapter_longer, copy_longer)
+    note = "`err_rel_0.02` by test condition (`synth-*`: synthetic test scenes, `hololens-*`: HoloLens test part):\n\n"
+    return publish(
+        "Table 6: hint density, noise and outliers at test time (synthetic test scenes)",
+        [row.name for row in table_rows], test_names(), note=note + summary(table_rows),
+    )  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
