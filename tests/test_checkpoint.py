@@ -171,3 +171,25 @@ def test_kill_at_a_random_moment_of_repeated_saves(tmp_path):
             proc.send_signal(signal.SIGKILL)
             proc.wait(timeout=60)
     assert load_checkpoint(path)["step"] >= 1
+
+
+SHIPPED = sorted((REPO_ROOT / "checkpoints").glob("*.pt")) + sorted((REPO_ROOT / "mvg" / "checkpoints").glob("*.pt"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_every_shipped_checkpoint_loads_and_predicts_a_depth_map(path, one_torch_thread):
+    from test_models_variance import make_batch
+
+    model, checkpoint = load_model(path)
+    stem = path.stem.split("-")
+    if stem[0] != "demo":  # checkpoints/<model>-<hints>[-variant].pt
+        assert model.name == stem[0]
+        assert model.guided == (stem[1] != "none")
+    batch = make_batch(1, height=64, width=96, num_depths=16, hint_density=0.03)
+    with torch.no_grad():
+        depth = model(batch)["depth"]
+    assert depth.shape == (1, 64, 96) and bool(torch.isfinite(depth).all())
+    # Cascade stages sweep around their coarser estimate, unclamped as the authors trained them, so
+    # a pixel may leave the batch's range on this random scene; the map as a whole may not.
+    low, high = float(batch["depth_min"][0]), float(batch["depth_max"][0])
+    assert low <= float(depth.median()) <= high
