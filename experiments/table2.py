@@ -91,7 +91,7 @@ def rows(iters: int, longer: Sequence[int] = ()) -> list[Row]:
         row = synth_row(f"t2-guidenet-{guidance}", "guidenet", guidance, iters)
         out.append(row)
         for steps in sorted(n for n in set(longer) if n > iters):
-            row = dataclasses.replace(row.continued(steps), name=f"t2-guidenet-{guidance}-{steps}")
+            row = row.continued(steps, f"t2-guidenet-{guidance}-{steps}")
             out.append(row)
     return out
 

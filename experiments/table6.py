@@ -122,7 +122,7 @@ def summary(table_rows: list[Row]) -> str:
         cells = []
         for test in tests:
             if _guidance(row) == "none":  # evaluated once, at the default condition
-                test = test.rsplit("-", 1)[0] + "-d0.03" if test.startswith("hololens") else "synth-d0.03"
+                test = "hololens-d0.03" if test.startswith("hololens") else "synth-d0.03"
             path = RESULTS / f"{row.name}__{test}.json"
             cells.append(f"{json.loads(path.read_text())['err_rel_0.02']:.3f}" if path.is_file() else "")
         if any(cells):
