@@ -20,7 +20,6 @@ Rows (``runner.synth_row`` protocol: synthetic train split, Adam 1e-3, batch 1):
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 from collections.abc import Sequence
