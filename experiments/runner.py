@@ -37,6 +37,7 @@ class Row:
     init: str | None = None  # name of the row whose checkpoint initialises this one (fine-tuning)
     threads: int = 1
     extends: str | None = None  # name of a row this one continues exactly (its schedule, longer)
+    fallback: tuple[str, str] | None = None  # (guided row, unguided row) combined by `mvg fallback`, not trained
 
     def continued(self, iters: int, name: str | None = None) -> Row:
         """This row's run continued exactly to ``iters`` steps, as row ``name`` (``<name>-<iters>``)."""
@@ -74,6 +75,14 @@ def train(row: Row) -> Path:
     """Train (or resume) ``row``; return its ``last.pt``."""
     out = RUNS / row.name
     last = out / "last.pt"
+    if row.fallback is not None:  # rebuilt whenever a part is newer
+        parts = [RUNS / part / "last.pt" for part in row.fallback]
+        for part, path in zip(row.fallback, parts):
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: train row {part!r} first (row {row.name!r} combines it)")
+        if not last.is_file() or any(p.stat().st_mtime > last.stat().st_mtime for p in parts):
+            _mvg(["fallback", "--guided", str(parts[0]), "--unguided", str(parts[1]), "--out", str(last)], row.threads)
+        return last
     if last.is_file():
         if checkpoint_step(last) >= row.iters:
             return last

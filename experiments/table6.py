@@ -27,6 +27,14 @@ Models (MVSNet, the protocol of ``runner.synth_row``, the same steps as Table 1)
   features).
 - ``t6-mvsnet-fmvg-copy-fixed`` (with ``--longer``): the guided-regulariser row trained at the fixed
   3 % without augmentation, to separate what the augmentation costs at 3 % from the design.
+- ``t6-mvsnet-fallback`` (with ``--longer``): no training, ``mvg fallback`` of the ``longer``-step
+  fixed-density and unguided models (:mod:`mvg.models.fallback`): each sample goes to the guided
+  model when it has a hint, else to the unguided one, so it is each of them to the bit where it
+  applies.
+- with ``--noisy N``: ``t6-mvsnet-fmvg-noisy``, the ``longer``-step fixed-density model trained
+  ``N`` more steps at its 3 % with noise and outliers (``AUGMENT_NOISY``, a new optimiser),
+  its control ``t6-mvsnet-fmvg-<longer + N>`` (the same model continued exactly at clean 3 %),
+  and ``t6-mvsnet-fallback-noisy``, the fallback with the noisy model for the hinted samples.
 
 Each is tested on the synthetic test scenes with fmvg hints at densities 0, 0.5, 1, 3 and 10 %,
 with 1 % and 3 % relative noise, and with 5 % outliers (at 3 %). The goal (issue 8, item 5):
@@ -34,7 +42,7 @@ with no hints the robust model within 5 % of the unguided one, at 3 % at least a
 fixed-density model.
 
     python experiments/table6.py [--iters 600] [--longer 900] [--adapter-longer 600]
-        [--copy-longer 900] [--report-only]
+        [--copy-longer 900] [--noisy 300] [--report-only]
 """
 
 from __future__ import annotations
@@ -53,6 +61,8 @@ AUGMENT = "{density: [0.005, 0.1], empty: 0.2, noise: [0.0, 0.03], outliers: [0.
 AUGMENT_WARM = "{density: [0.005, 0.1], empty: 0.3, noise: [0.0, 0.03], outliers: [0.0, 0.05]}"
 #: The same for the hint branch (samples without hints would teach it nothing).
 AUGMENT_ADAPTER = "{density: [0.005, 0.1], noise: [0.0, 0.03], outliers: [0.0, 0.05]}"
+#: The fixed-density model continued with sensor-like noise and outliers at its own 3 % (``--noisy``).
+AUGMENT_NOISY = "{noise: [0.0, 0.03], outliers: [0.0, 0.05]}"
 #: Test conditions: name -> extra ``mvg eval`` arguments (fmvg hints, seed 0).
 CONDITIONS = {
     "d0": ("--density", "0"),
@@ -66,9 +76,11 @@ CONDITIONS = {
 }
 
 
-def rows(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int = 0) -> list[Row]:
+def rows(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int = 0, noisy: int = 0) -> list[Row]:
     """The three models; with ``longer`` > ``iters`` also each of them continued to ``longer`` steps
-    (rows ``t6-<model>-<longer>``, the same runs resumed exactly, in their own folders)."""
+    (rows ``t6-<model>-<longer>``, the same runs resumed exactly, in their own folders), and the
+    rows named in the module docs; with ``noisy`` also the ``longer``-step fixed-density model
+    continued ``noisy`` steps under ``AUGMENT_NOISY`` and, as its control, exactly (fixed 3 %)."""
     base = [
         synth_row(f"t1-{MODEL}-none", MODEL, "none", iters),
         synth_row(f"t1-{MODEL}-fmvg", MODEL, "fmvg", iters),
@@ -97,7 +109,24 @@ def rows(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int 
     )  # fmt: skip
     extra += [copy] + ([copy.continued(copy_longer)] if copy_longer > copy.iters else [])
     extra += [copy_features, copy_fixed]
+    if noisy:
+        fixed = continued[1]
+        noisy_row = synth_row(f"{fixed.name.rsplit('-', 1)[0]}-noisy", MODEL, "fmvg", noisy,
+                              "--set", f"data.options.hint_augment={AUGMENT_NOISY}")
+        extra += [fixed.continued(longer + noisy, f"t6-{MODEL}-fmvg-{longer + noisy}"),
+                  dataclasses.replace(noisy_row, init=fixed.name)]
+    # Fallbacks: the guided model for samples with hints, the unguided one (same steps) for the others.
+    unguided = continued[0].name
+    extra += [fallback_row(f"t6-{MODEL}-fallback", continued[1].name, unguided)]
+    if noisy:
+        extra += [fallback_row(f"t6-{MODEL}-fallback-noisy", extra[-2].name, unguided)]
     return base + continued + [dataclasses.replace(warm, init=base[0].name), adapter, *extra]
+
+
+def fallback_row(name: str, guided: str, unguided: str) -> Row:
+    """Row ``name``: ``mvg fallback`` of the rows ``guided`` and ``unguided`` (nothing trained; its
+    guidance is ``guided``'s)."""
+    return Row(name, ("--guidance", "fmvg"), 0, fallback=(guided, unguided))
 
 
 #: Conditions also tested on the HoloLens test part (real sensor depth, no fine-tuning).
@@ -130,8 +159,8 @@ def summary(table_rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def report(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int = 0) -> int:
-    table_rows = rows(iters, longer, adapter_longer, copy_longer)
+def report(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int = 0, noisy: int = 0) -> int:
+    table_rows = rows(iters, longer, adapter_longer, copy_longer, noisy)
     note = "`err_rel_0.02` by test condition (`synth-*`: synthetic test scenes, `hololens-*`: HoloLens test part):\n\n"
     return publish(
         "Table 6: hint density, noise and outliers at test time (synthetic test scenes)",
@@ -146,12 +175,14 @@ def main(argv: list[str] | None = None) -> int:
                         help="also continue the hint-branch row to this many (branch) steps")
     parser.add_argument("--copy-longer", type=int, default=0,
                         help="also continue the guided-regulariser row to this many steps")
+    parser.add_argument("--noisy", type=int, default=0,
+                        help="also continue the --longer fixed-density model this many steps with noise and outliers")
     args = parser.parse_args(argv)
     configure_logging()
     if args.report_only:
-        return report(args.iters, args.longer, args.adapter_longer, args.copy_longer)
+        return report(args.iters, args.longer, args.adapter_longer, args.copy_longer, args.noisy)
     _, test_root = hololens_parts(0.6)
-    for row in rows(args.iters, args.longer, args.adapter_longer, args.copy_longer):
+    for row in rows(args.iters, args.longer, args.adapter_longer, args.copy_longer, args.noisy):
         train(row)
         for condition, extra in CONDITIONS.items():
             # The unguided model ignores hints: one evaluation stands for every condition.
@@ -160,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
             evaluate(row, synth_test("--guidance", "fmvg", *extra, name=f"synth-{condition}"))
             if condition in HOLOLENS_CONDITIONS:
                 evaluate(row, hololens_test(test_root, "--guidance", "fmvg", *extra, name=f"hololens-{condition}"))
-    return report(args.iters, args.longer, args.adapter_longer, args.copy_longer)
+    return report(args.iters, args.longer, args.adapter_longer, args.copy_longer, args.noisy)
 
 
 if __name__ == "__main__":

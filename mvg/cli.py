@@ -20,6 +20,7 @@ _SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train", "train a (guided) MVS network"),
     "eval": ("eval", "evaluate depth maps of a checkpoint on a dataset"),
     "reconstruct": ("reconstruct", "depth for every view of a scene, fused into a coloured point cloud"),
+    "fallback": ("fallback", "combine a guided and an unguided checkpoint: unguided where a sample has no hints"),
     "sfm": ("sfm", "turn photos (or a COLMAP model) into an mvg scene with SfM-point hints"),
 }
 

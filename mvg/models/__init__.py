@@ -50,6 +50,12 @@ def _guidenet() -> type[MVSModel]:
     return GuideNet
 
 
+def _fallback() -> type[MVSModel]:
+    from mvg.models.fallback import HintFallback
+
+    return HintFallback
+
+
 #: name -> function returning the model class (the modules import on first use).
 MODELS: dict[str, Callable[[], type[MVSModel]]] = {
     "mvsnet": _mvsnet,
@@ -58,6 +64,7 @@ MODELS: dict[str, Callable[[], type[MVSModel]]] = {
     "patchmatchnet": _patchmatchnet,
     "d2hc_rmvsnet": _d2hc_rmvsnet,
     "guidenet": _guidenet,  # depth completion from the reference image + hints (paper Table 2)
+    "fallback": _fallback,  # a guided network, an unguided one for the samples without hints
 }
 
 
