@@ -7,15 +7,22 @@ Rows (``runner.synth_row`` protocol: synthetic train split, Adam 1e-3, batch 1):
   view's own 3 % hints and its image (the usual depth-completion setting);
 - ``t2-guidenet-fmvg``: the same network with the filtered multi-view hints (fmvg), the exact
   input the guided MVS networks get, plus the reference image;
+- ``t2-guidenet-prior-{g,fmvg}``: the same network with ``output=prior``: a bounded relative
+  residual over a dense fill of the hints (:func:`mvg.models.guidenet.hint_prior`), which starts
+  as that fill (the zero-initialised residual);
 - ``t2-interp-{g,mvg,fmvg}``: no network: the hints linearly interpolated over their Delaunay
   triangulation (nearest hint outside it), the floor any completion network must beat;
+- ``t2-prior-{g,mvg,fmvg}``: no network: ``hint_prior`` alone (what the prior rows start from);
 - for comparison, Table 1's ``t1-mvsnet-fmvg`` and Table 4's ``t4-cas_mvsnet-fmvg`` (run those
   scripts first; their rows are read from the cache).
 
-- with ``--longer N [M ...]``: ``t2-guidenet-{g,fmvg}-N``, the same runs continued exactly to N
-  steps (then from there to M...; GuideNet is the cheapest network to train, about 0.3 s per step).
+- with ``--longer N [M ...]``: ``t2-guidenet-{g,fmvg}-N`` and ``t2-guidenet-prior-{g,fmvg}-N``,
+  the same runs continued exactly to N steps (then from there to M...; GuideNet is the cheapest
+  network to train, about 0.3 s per step).
+- with ``--rows NAME ...``: train and evaluate only the GuideNet rows named (e.g. one per process,
+  to train two rows in parallel); the table always lists every row with a cached result.
 
-    python experiments/table2.py [--iters 600] [--longer 1500 4500] [--report-only]
+    python experiments/table2.py [--iters 600] [--longer 1500 4500] [--rows NAME ...] [--report-only]
 """
 
 from __future__ import annotations
@@ -49,14 +56,29 @@ def interpolate_hints(hints: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(dense), dense, nearest).astype(np.float32)
 
 
-def interpolation_row(name: str, data: DataConfig) -> dict:
-    """Depth metrics of :func:`interpolate_hints` on every sample of ``data`` (cached like an
-    evaluation, as row ``t2-interp-<guidance>``)."""
+def prior_hints(hints: np.ndarray) -> np.ndarray:
+    """``[H,W]`` dense depth from the ``[H,W]`` sparse ``hints`` (0 = none): the GuideNet prior
+    output's :func:`mvg.models.guidenet.hint_prior` (float32); zeros without hints."""
+    import torch
+
+    from mvg.models.guidenet import hint_prior
+
+    prior, _ = hint_prior(torch.from_numpy(np.ascontiguousarray(hints, dtype=np.float32))[None, None])
+    return prior[0, 0].numpy()
+
+
+#: The no-network rows: ``t2-<name>-<guidance>`` fills the hints with the function.
+FILLS = {"interp": interpolate_hints, "prior": prior_hints}
+
+
+def interpolation_row(name: str, data: DataConfig, fill: str = "interp") -> dict:
+    """Depth metrics of the :data:`FILLS` function ``fill`` on every sample of ``data`` (cached like
+    an evaluation, as row ``t2-<fill>-<guidance>``)."""
     from mvg.evaluate import DepthMetrics
     from mvg.fsutil import atomic_write_text
     from mvg.train import build_dataset
 
-    path = RESULTS / f"t2-interp-{data.guidance}__{name}.json"
+    path = RESULTS / f"t2-{fill}-{data.guidance}__{name}.json"
     if path.is_file():
         return json.loads(path.read_text())
     dataset = build_dataset(data)
@@ -64,7 +86,7 @@ def interpolation_row(name: str, data: DataConfig) -> dict:
     for index in range(len(dataset)):
         sample = dataset[index]
         hints = sample["hints"][0].numpy()
-        metrics.update(interpolate_hints(hints), sample["depth"].numpy() * sample["mask"].numpy(), hints)
+        metrics.update(FILLS[fill](hints), sample["depth"].numpy() * sample["mask"].numpy(), hints)
     result = {**metrics.compute(), "images": len(dataset)}
     RESULTS.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(result, indent=2) + "\n")
@@ -86,17 +108,21 @@ def rows(iters: int, longer: Sequence[int] = ()) -> list[Row]:
     """The GuideNet rows, and each of them continued to every step count of ``longer`` above
     ``iters`` (in increasing order, each run continuing the one before)."""
     out = []
-    for guidance in ("g", "fmvg"):
-        row = synth_row(f"t2-guidenet-{guidance}", "guidenet", guidance, iters)
-        out.append(row)
-        for steps in sorted(n for n in set(longer) if n > iters):
-            row = row.continued(steps, f"t2-guidenet-{guidance}-{steps}")
+    variants = {"": (), "prior-": ("--set", "model.options.output=prior")}
+    for variant, extra in variants.items():
+        for guidance in ("g", "fmvg"):
+            name = f"t2-guidenet-{variant}{guidance}"
+            row = synth_row(name, "guidenet", guidance, iters, *extra)
             out.append(row)
+            for steps in sorted(n for n in set(longer) if n > iters):
+                row = row.continued(steps, f"{name}-{steps}")
+                out.append(row)
     return out
 
 
 def report(iters: int, longer: Sequence[int] = ()) -> int:
-    names = ["t2-interp-g", "t2-interp-mvg", "t2-interp-fmvg", *(row.name for row in rows(iters, longer)), *COMPARED]
+    fills = [f"t2-{fill}-{guidance}" for fill in FILLS for guidance in ("g", "mvg", "fmvg")]
+    names = [*fills, *(row.name for row in rows(iters, longer)), *COMPARED]
     return publish("Table 2: guided depth completion vs guided MVS (synthetic training)", names, TESTS)
 
 
@@ -104,18 +130,27 @@ def main(argv: list[str] | None = None) -> int:
     parser = experiment_parser(__doc__, 600)
     parser.add_argument("--longer", type=int, nargs="+", default=[],
                         help="also continue the GuideNet rows to these step counts (each from the one before)")
+    parser.add_argument("--rows", nargs="+", default=None, metavar="NAME",
+                        help="train and evaluate only these GuideNet rows (default: all)")
     args = parser.parse_args(argv)
     configure_logging()
     if args.report_only:
         return report(args.iters, args.longer)
+    selected = rows(args.iters, args.longer)
+    if args.rows is not None:
+        unknown = sorted(set(args.rows) - {row.name for row in selected})
+        if unknown:
+            parser.error(f"--rows: unknown rows {unknown}; expected some of {[row.name for row in selected]}")
+        selected = [row for row in selected if row.name in args.rows]
     _, test_root = hololens_parts(0.6)
-    for row in rows(args.iters, args.longer):
+    for row in selected:
         train(row)
         evaluate(row, synth_test())
         evaluate(row, hololens_test(test_root))
-    for guidance in ("g", "mvg", "fmvg"):
-        for name, data in interpolation_tests(str(test_root), guidance).items():
-            interpolation_row(name, data)
+    for fill in FILLS:
+        for guidance in ("g", "mvg", "fmvg"):
+            for name, data in interpolation_tests(str(test_root), guidance).items():
+                interpolation_row(name, data, fill)
     return report(args.iters, args.longer)
 
 
