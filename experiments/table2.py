@@ -10,15 +10,17 @@ Rows (``runner.synth_row`` protocol: synthetic train split, Adam 1e-3, batch 1):
 - ``t2-guidenet-prior-{g,fmvg}``: the same network with ``output=prior``: a bounded relative
   residual over a dense fill of the hints (:func:`mvg.models.guidenet.hint_prior`), which starts
   as that fill (the zero-initialised residual);
+- ``t2-guidenet-prior-l1-{g,fmvg}``: the same with ``depth_loss=log_l1`` (L1 on the log depth
+  instead of smooth L1 on the depth);
 - ``t2-interp-{g,mvg,fmvg}``: no network: the hints linearly interpolated over their Delaunay
   triangulation (nearest hint outside it), the floor any completion network must beat;
 - ``t2-prior-{g,mvg,fmvg}``: no network: ``hint_prior`` alone (what the prior rows start from);
 - for comparison, Table 1's ``t1-mvsnet-fmvg`` and Table 4's ``t4-cas_mvsnet-fmvg`` (run those
   scripts first; their rows are read from the cache).
 
-- with ``--longer N [M ...]``: ``t2-guidenet-{g,fmvg}-N`` and ``t2-guidenet-prior-{g,fmvg}-N``,
-  the same runs continued exactly to N steps (then from there to M...; GuideNet is the cheapest
-  network to train, about 0.3 s per step).
+- with ``--longer N [M ...]``: ``t2-guidenet-{,prior-,prior-l1-}{g,fmvg}-N``, the same runs
+  continued exactly to N steps (then from there to M...; GuideNet is the cheapest network to
+  train, about 0.3 s per step).
 - with ``--rows NAME ...``: train and evaluate only the GuideNet rows named (e.g. one per process,
   to train two rows in parallel); the table always lists every row with a cached result.
 
@@ -108,7 +110,8 @@ def rows(iters: int, longer: Sequence[int] = ()) -> list[Row]:
     """The GuideNet rows, and each of them continued to every step count of ``longer`` above
     ``iters`` (in increasing order, each run continuing the one before)."""
     out = []
-    variants = {"": (), "prior-": ("--set", "model.options.output=prior")}
+    prior = ("--set", "model.options.output=prior")
+    variants = {"": (), "prior-": prior, "prior-l1-": (*prior, "--set", "model.options.depth_loss=log_l1")}
     for variant, extra in variants.items():
         for guidance in ("g", "fmvg"):
             name = f"t2-guidenet-{variant}{guidance}"

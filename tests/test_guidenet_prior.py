@@ -253,3 +253,21 @@ def test_prior_model_checkpoint_round_trip(tmp_path, tiny_batch: dict[str, Any])
     assert loaded.config == model.config
     with torch.no_grad():
         torch.testing.assert_close(loaded(tiny_batch)["depth"], model(tiny_batch)["depth"], rtol=0, atol=0)
+
+
+def test_log_l1_depth_loss(tiny_batch: dict[str, Any]) -> None:
+    """``depth_loss="log_l1"``: the mean ``|log depth - log gt|`` over valid GT (the confidence term
+    unchanged), zero with a gradient path when no GT pixel is valid."""
+    model = build("guidenet", guided=True, output="prior", depth_loss="log_l1", confidence_weight=0.0, **TINY).train()
+    out = model(tiny_batch)
+    loss, logs = model.loss(out, tiny_batch)
+    depth, gt, mask = out["depth"].detach(), tiny_batch["depth"], tiny_batch["mask"]
+    expected = (depth.log() - gt.log()).abs()[mask].mean()
+    assert loss.item() == pytest.approx(float(expected), rel=1e-5) and logs["loss"] == pytest.approx(loss.item())
+    loss.backward()
+    assert float(model.head.weight.grad[0].abs().sum()) > 0
+    stages = {"1": {"depth": tiny_batch["stages"]["1"]["depth"], "mask": torch.zeros_like(mask)}}
+    empty, _ = model.loss(model(tiny_batch), {**tiny_batch, "stages": stages})
+    assert empty.item() == 0.0 and empty.requires_grad
+    with pytest.raises(ValueError, match=r"depth_loss: expected one of \['smooth_l1', 'log_l1'\]"):
+        build_model("guidenet", depth_loss="l2")

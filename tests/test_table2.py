@@ -34,6 +34,8 @@ def test_rows_add_the_prior_variant_and_its_continuations(table2) -> None:
         "t2-guidenet-fmvg", "t2-guidenet-fmvg-1500", "t2-guidenet-fmvg-3000",
         "t2-guidenet-prior-g", "t2-guidenet-prior-g-1500", "t2-guidenet-prior-g-3000",
         "t2-guidenet-prior-fmvg", "t2-guidenet-prior-fmvg-1500", "t2-guidenet-prior-fmvg-3000",
+        "t2-guidenet-prior-l1-g", "t2-guidenet-prior-l1-g-1500", "t2-guidenet-prior-l1-g-3000",
+        "t2-guidenet-prior-l1-fmvg", "t2-guidenet-prior-l1-fmvg-1500", "t2-guidenet-prior-l1-fmvg-3000",
     ]  # fmt: skip
     prior = rows["t2-guidenet-prior-fmvg"]
     base = rows["t2-guidenet-fmvg"]
@@ -41,6 +43,8 @@ def test_rows_add_the_prior_variant_and_its_continuations(table2) -> None:
     assert "model.options.output=prior" not in base.train_args  # the old rows are unchanged
     assert rows["t2-guidenet-prior-fmvg-1500"].extends == "t2-guidenet-prior-fmvg"
     assert rows["t2-guidenet-prior-fmvg-3000"].extends == "t2-guidenet-prior-fmvg-1500"
+    l1 = rows["t2-guidenet-prior-l1-fmvg"].train_args
+    assert l1 == (*prior.train_args, "--set", "model.options.depth_loss=log_l1")
 
 
 def test_fills_on_a_plane(table2) -> None:

@@ -69,6 +69,8 @@ from mvg.modulation import GuidanceConfig
 
 #: The depth parametrisations of :class:`GuideNet.Config` ``output``.
 OUTPUTS: tuple[str, ...] = ("range", "prior")
+#: The depth losses of :class:`GuideNet.Config` ``depth_loss``.
+DEPTH_LOSSES: tuple[str, ...] = ("smooth_l1", "log_l1")
 
 
 def _sum_pool2(x: torch.Tensor) -> torch.Tensor:
@@ -392,6 +394,9 @@ class GuideNet(MVSModel):
             residual_scale: ``s`` of ``"prior"``: the depth is ``prior exp(s tanh(logit))``, within
                 a factor ``exp(+-s)`` of the prior.
             prior_sigma: ``sigma_factor`` of :func:`hint_prior` (``"prior"`` only).
+            depth_loss: ``"smooth_l1"`` (the default: smooth L1 on the depth, in scene units) or
+                ``"log_l1"`` (L1 on the log depth: a relative error, whose gradient does not fade
+                for the small errors that decide the relative-threshold metrics).
         """
 
         channels: tuple[int, ...] = (16, 32, 48, 64)
@@ -401,6 +406,7 @@ class GuideNet(MVSModel):
         output: str = "range"
         residual_scale: float = 0.5
         prior_sigma: float = 0.4
+        depth_loss: str = "smooth_l1"
 
         def __post_init__(self) -> None:
             channels = tuple(int(c) for c in self.channels)
@@ -421,6 +427,8 @@ class GuideNet(MVSModel):
                 raise ValueError(f"residual_scale: expected > 0, got {self.residual_scale}")
             if not (self.prior_sigma > 0.0):
                 raise ValueError(f"prior_sigma: expected > 0, got {self.prior_sigma}")
+            if self.depth_loss not in DEPTH_LOSSES:
+                raise ValueError(f"depth_loss: expected one of {list(DEPTH_LOSSES)}, got {self.depth_loss!r}")
 
     def __init__(self, config: Config, *, guided: bool = False, guidance: GuidanceConfig | None = None) -> None:
         super().__init__(config, guided=guided, guidance=guidance)
@@ -503,11 +511,30 @@ class GuideNet(MVSModel):
             out["prior"] = prior[0]
         return out
 
+    def depth_loss(
+        self, outputs: Mapping[str, Any], batch: Mapping[str, Any]
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """``(loss, logs)`` of the depth alone: smooth L1 (:func:`mvg.models.common.stage_loss`) or,
+        with ``depth_loss="log_l1"``, the mean ``|log depth - log gt|`` over valid full-resolution GT
+        (0 with a gradient path when none is valid); the same log keys either way."""
+        if self.config.depth_loss == "smooth_l1":
+            return stage_loss(outputs["stage_depths"], batch["stages"], {"1": 1.0})
+        depth = outputs["stage_depths"]["1"]
+        target = batch["stages"]["1"]["depth"].to(depth)
+        mask = batch["stages"]["1"]["mask"].to(depth.device).bool() & (target > 0)
+        if bool(mask.any()):
+            tiny = torch.finfo(depth.dtype).tiny  # a depth_min of 0 reached by rounding: finite, not -inf
+            loss = (depth[mask].clamp_min(tiny).log() - target[mask].log()).abs().mean()
+        else:
+            loss = depth.sum() * 0.0
+        value = float(loss.detach())
+        return loss, {"loss_stage1": value, "loss": value}
+
     def loss(self, outputs: Mapping[str, Any], batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Smooth L1 on valid full-resolution GT, plus ``confidence_weight`` times the confidence's
-        binary cross-entropy against ``|depth - gt| < confidence_threshold (depth_max - depth_min)``
-        (on valid GT; the depth is detached there)."""
-        depth_loss, logs = stage_loss(outputs["stage_depths"], batch["stages"], {"1": 1.0})
+        """:meth:`depth_loss` on valid full-resolution GT, plus ``confidence_weight`` times the
+        confidence's binary cross-entropy against ``|depth - gt| < confidence_threshold (depth_max -
+        depth_min)`` (on valid GT; the depth is detached there)."""
+        depth_loss, logs = self.depth_loss(outputs, batch)
         if self.config.confidence_weight == 0:
             return depth_loss, logs
         depth = outputs["depth"].detach()
@@ -529,6 +556,7 @@ class GuideNet(MVSModel):
 
 
 __all__ = [
+    "DEPTH_LOSSES",
     "OUTPUTS",
     "GuideNet",
     "GuidedConv",
