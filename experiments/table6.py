@@ -33,8 +33,9 @@ Models (MVSNet, the protocol of ``runner.synth_row``, the same steps as Table 1)
   applies.
 - with ``--noisy N``: ``t6-mvsnet-fmvg-noisy``, the ``longer``-step fixed-density model trained
   ``N`` more steps at its 3 % with noise and outliers (``AUGMENT_NOISY``, a new optimiser),
-  its control ``t6-mvsnet-fmvg-<longer + N>`` (the same model continued exactly at clean 3 %),
-  and ``t6-mvsnet-fallback-noisy``, the fallback with the noisy model for the hinted samples.
+  its controls ``t6-mvsnet-fmvg-<longer + N>`` (the same model continued exactly at clean 3 %) and
+  ``t6-mvsnet-fmvg-restart`` (restarted like it, a new optimiser, at clean 3 %), and
+  ``t6-mvsnet-fallback-noisy``, the fallback with the noisy model for the hinted samples.
 
 Each is tested on the synthetic test scenes with fmvg hints at densities 0, 0.5, 1, 3 and 10 %,
 with 1 % and 3 % relative noise, and with 5 % outliers (at 3 %). The goal (issue 8, item 5):
@@ -113,13 +114,16 @@ def rows(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int 
         fixed = continued[1]
         noisy_row = synth_row(f"{fixed.name.rsplit('-', 1)[0]}-noisy", MODEL, "fmvg", noisy,
                               "--set", f"data.options.hint_augment={AUGMENT_NOISY}")
+        # Controls: the same model continued exactly, and restarted like the noisy row (a new
+        # optimiser) at its clean 3 %.
+        clean_row = synth_row(f"{fixed.name.rsplit('-', 1)[0]}-restart", MODEL, "fmvg", noisy)
         extra += [fixed.continued(longer + noisy, f"t6-{MODEL}-fmvg-{longer + noisy}"),
-                  dataclasses.replace(noisy_row, init=fixed.name)]
+                  dataclasses.replace(noisy_row, init=fixed.name), dataclasses.replace(clean_row, init=fixed.name)]
     # Fallbacks: the guided model for samples with hints, the unguided one (same steps) for the others.
     unguided = continued[0].name
     extra += [fallback_row(f"t6-{MODEL}-fallback", continued[1].name, unguided)]
     if noisy:
-        extra += [fallback_row(f"t6-{MODEL}-fallback-noisy", extra[-2].name, unguided)]
+        extra += [fallback_row(f"t6-{MODEL}-fallback-noisy", f"t6-{MODEL}-fmvg-noisy", unguided)]
     return base + continued + [dataclasses.replace(warm, init=base[0].name), adapter, *extra]
 
 
