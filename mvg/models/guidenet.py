@@ -33,6 +33,10 @@ fraction of ``[depth_min, depth_max]``, which the range sigmoid hardly resolves.
   parametrisation, whose value at logit 0 (the zero-initialised start) is the mid-range depth
   ``(depth_min + depth_max) / 2``, which is also what the prior channel carries there.
 
+Train it with ``depth_loss="log_l1"`` (L1 on the log depth): with the default smooth L1 (nearly L2
+at metre-scale depths) the network drifts away from a prior that was already within 2 % at most
+pixels (docs/RESULTS.md, Table 2, session 5).
+
 **Guided convolution** (:class:`GuidedConv`, GuideNet's factorisation): the guidance features
 predict, per pixel, one ``K x K`` kernel per channel (a spatially-variant depthwise convolution,
 :func:`spatially_variant_depthwise_conv`), followed by a cross-channel ``1 x 1`` kernel predicted
