@@ -43,7 +43,7 @@ with no hints the robust model within 5 % of the unguided one, at 3 % at least a
 fixed-density model.
 
     python experiments/table6.py [--iters 600] [--longer 900] [--adapter-longer 600]
-        [--copy-longer 900] [--noisy 300] [--report-only]
+        [--copy-longer 900] [--noisy 300] [--noisy-seeds 2] [--report-only]
 """
 
 from __future__ import annotations
@@ -77,11 +77,13 @@ CONDITIONS = {
 }
 
 
-def rows(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int = 0, noisy: int = 0) -> list[Row]:
+def rows(
+    iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int = 0, noisy: int = 0, noisy_seeds: int = 1
+) -> list[Row]:
     """The three models; with ``longer`` > ``iters`` also each of them continued to ``longer`` steps
     (rows ``t6-<model>-<longer>``, the same runs resumed exactly, in their own folders), and the
     rows named in the module docs; with ``noisy`` also the ``longer``-step fixed-density model
-    continued ``noisy`` steps under ``AUGMENT_NOISY`` and, as its control, exactly (fixed 3 %)."""
+    continued ``noisy`` steps under ``AUGMENT_NOISY`` and its controls, with ``noisy_seeds`` seeds."""
     base = [
         synth_row(f"t1-{MODEL}-none", MODEL, "none", iters),
         synth_row(f"t1-{MODEL}-fmvg", MODEL, "fmvg", iters),
@@ -117,8 +119,14 @@ def rows(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int 
         # Controls: the same model continued exactly, and restarted like the noisy row (a new
         # optimiser) at its clean 3 %.
         clean_row = synth_row(f"{fixed.name.rsplit('-', 1)[0]}-restart", MODEL, "fmvg", noisy)
-        extra += [fixed.continued(longer + noisy, f"t6-{MODEL}-fmvg-{longer + noisy}"),
-                  dataclasses.replace(noisy_row, init=fixed.name), dataclasses.replace(clean_row, init=fixed.name)]
+        pair = [dataclasses.replace(row, init=fixed.name) for row in (noisy_row, clean_row)]
+        # More seeds of the pair (data order and training hints): the differences are small.
+        pair += [
+            dataclasses.replace(row, name=f"{row.name}-seed{seed}",
+                                train_args=(*row.train_args, "--set", f"train.seed={seed}", "--set", f"data.seed={seed}"))
+            for seed in range(1, noisy_seeds) for row in pair[:2]
+        ]  # fmt: skip
+        extra += [fixed.continued(longer + noisy, f"t6-{MODEL}-fmvg-{longer + noisy}"), *pair]
     # Fallbacks: the guided model for samples with hints, the unguided one (same steps) for the others.
     unguided = continued[0].name
     extra += [fallback_row(f"t6-{MODEL}-fallback", continued[1].name, unguided)]
@@ -163,8 +171,9 @@ def summary(table_rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def report(iters: int, longer: int = 0, adapter_longer: int = 0, copy_longer: int = 0, noisy: int = 0) -> int:
-    table_rows = rows(iters, longer, adapter_longer, copy_longer, noisy)
+def report(*args: int) -> int:
+    """Print and publish the table of the rows of ``rows(*args)``."""
+    table_rows = rows(*args)
     note = "`err_rel_0.02` by test condition (`synth-*`: synthetic test scenes, `hololens-*`: HoloLens test part):\n\n"
     return publish(
         "Table 6: hint density, noise and outliers at test time (synthetic test scenes)",
@@ -181,12 +190,14 @@ def main(argv: list[str] | None = None) -> int:
                         help="also continue the guided-regulariser row to this many steps")
     parser.add_argument("--noisy", type=int, default=0,
                         help="also continue the --longer fixed-density model this many steps with noise and outliers")
+    parser.add_argument("--noisy-seeds", type=int, default=1, help="seeds of the --noisy row and its restarted control")
     args = parser.parse_args(argv)
+    row_args = (args.iters, args.longer, args.adapter_longer, args.copy_longer, args.noisy, args.noisy_seeds)
     configure_logging()
     if args.report_only:
-        return report(args.iters, args.longer, args.adapter_longer, args.copy_longer, args.noisy)
+        return report(*row_args)
     _, test_root = hololens_parts(0.6)
-    for row in rows(args.iters, args.longer, args.adapter_longer, args.copy_longer, args.noisy):
+    for row in rows(*row_args):
         train(row)
         for condition, extra in CONDITIONS.items():
             # The unguided model ignores hints: one evaluation stands for every condition.
@@ -195,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
             evaluate(row, synth_test("--guidance", "fmvg", *extra, name=f"synth-{condition}"))
             if condition in HOLOLENS_CONDITIONS:
                 evaluate(row, hololens_test(test_root, "--guidance", "fmvg", *extra, name=f"hololens-{condition}"))
-    return report(args.iters, args.longer, args.adapter_longer, args.copy_longer, args.noisy)
+    return report(*row_args)
 
 
 if __name__ == "__main__":

@@ -182,12 +182,17 @@ def test_every_shipped_checkpoint_loads_and_predicts_a_depth_map(path, one_torch
 
     model, checkpoint = load_model(path)
     stem = path.stem.split("-")
+    fallback = model.name == "fallback"  # a guided and an unguided network (mvg fallback)
     if stem[0] != "demo":  # checkpoints/<model>-<hints>[-variant].pt
-        assert model.name == stem[0]
+        assert (model.guided_net.name if fallback else model.name) == stem[0]
         assert model.guided == (stem[1] != "none")
     batch = make_batch(1, height=64, width=96, num_depths=16, hint_density=0.03)
     with torch.no_grad():
         depth = model(batch)["depth"]
+        if fallback:
+            empty = {**batch, "hints": torch.zeros_like(batch["hints"])}
+            assert torch.equal(model(empty)["depth"], model.unguided_net(empty)["depth"])
+            assert torch.equal(depth, model.guided_net(batch)["depth"])
     assert depth.shape == (1, 64, 96) and bool(torch.isfinite(depth).all())
     # Cascade stages sweep around their coarser estimate, unclamped as the authors trained them, so
     # a pixel may leave the batch's range on this random scene; the map as a whole may not.
