@@ -85,6 +85,8 @@ def test_the_two_networks_must_match_their_roles() -> None:
         HintFallback.Config(guided_model=guided, unguided_model=other)
     with pytest.raises(ValueError, match="guided_model: expected a model spec"):
         HintFallback.Config(guided_model="mvsnet", unguided_model=unguided)
+    with pytest.raises(ValueError, match="mvg fallback` builds one"):
+        build_model("fallback", guided=True)
     with pytest.raises(ValueError, match="is a guided model"):
         HintFallback(HintFallback.Config(guided_model=guided, unguided_model=unguided), guided=False)
 

@@ -29,7 +29,10 @@ from mvg.modulation import GuidanceConfig
 def _spec(value: Any, arg: str) -> dict[str, Any]:
     """``value`` as a model spec (:meth:`MVSModel.config_dict`), checked for the keys it needs."""
     if not isinstance(value, Mapping) or not isinstance(value.get("name"), str):
-        raise ValueError(f"{arg}: expected a model spec (a mapping with 'name', 'guided', 'guidance', 'config'), got {value!r}")
+        raise ValueError(
+            f"{arg}: expected a model spec (a mapping with 'name', 'guided', 'guidance', 'config'; "
+            f"`mvg fallback` builds one from two checkpoints), got {value!r}"
+        )
     return dict(value)
 
 
@@ -80,8 +83,8 @@ class HintFallback(MVSModel):
             unguided_model: the network for samples without (``guided`` false).
         """
 
-        guided_model: Mapping[str, Any]
-        unguided_model: Mapping[str, Any]
+        guided_model: Mapping[str, Any] | None = None
+        unguided_model: Mapping[str, Any] | None = None
 
         def __post_init__(self) -> None:
             guided, unguided = _spec(self.guided_model, "guided_model"), _spec(self.unguided_model, "unguided_model")
