@@ -43,7 +43,7 @@ with no hints the robust model within 5 % of the unguided one, at 3 % at least a
 fixed-density model.
 
     python experiments/table6.py [--iters 600] [--longer 900] [--adapter-longer 600]
-        [--copy-longer 900] [--noisy 300] [--noisy-seeds 2] [--report-only]
+        [--copy-longer 900] [--noisy 300] [--noisy-seeds 3] [--report-only]
 """
 
 from __future__ import annotations
