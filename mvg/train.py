@@ -290,6 +290,11 @@ def _resume_checkpoint(config: ExperimentConfig, resume: str | Path | bool | Non
     saved = ckpt.get("config")
     if saved is None:
         raise CheckpointError(f"{path}: holds no training config; use --init to start a new run from its weights")
+    if ckpt.get("optimizer") is None:
+        raise CheckpointError(
+            f"{path}: holds weights only (no optimizer state), so its run cannot be continued; "
+            "use --init to start a new run from its weights"
+        )
     saved_cfg = from_dict(saved)
     for section in ("model", "data"):
         if getattr(saved_cfg, section) != getattr(config, section):

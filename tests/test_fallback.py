@@ -16,7 +16,7 @@ import torch
 
 from mvg.checkpoint import load_checkpoint, load_model, save_checkpoint
 from mvg.cli import main
-from mvg.config import to_dict
+from mvg.config import from_dict, to_dict
 from mvg.models import build_model, model_from_config
 from mvg.models.fallback import HintFallback, merge_samples, select_samples
 from test_models_variance import build, make_batch, with_hints
@@ -114,9 +114,12 @@ def test_cli_combines_checkpoints_and_a_resumed_run_trains_only_the_guided_netwo
     assert main(["fallback", "--guided", str(unguided), "--unguided", str(guided), "--out", str(tmp_path / "x.pt")]) == 2
     assert "expected a guided network" in capsys.readouterr().err and not (tmp_path / "x.pt").exists()
 
-    # Resuming the combined checkpoint fine-tunes the guided network; the unguided one stays as loaded.
-    config = tiny_config(scene, tmp_path / "tuned", iters=2, freeze=("unguided_net",))
-    config = dataclasses.replace(config, model=dataclasses.replace(config.model, name="fallback", options=ckpt["config"]["model"]["options"]))
+    # Weights only: not resumed (a clear error), but its config fine-tunes the guided half from it.
+    assert main(["train", "--resume", str(out)]) == 2
+    assert "weights only" in capsys.readouterr().err
+    assert ckpt["config"]["train"]["out"] == str(tmp_path / "fallback")  # not the guided run's folder
+    config = from_dict(ckpt["config"])
+    config = dataclasses.replace(config, train=dataclasses.replace(config.train, iters=2))
     result = train(config, init=out)
     tuned = load_checkpoint(result.checkpoint)["state_dict"]
     before = load_checkpoint(out)["state_dict"]

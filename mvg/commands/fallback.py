@@ -6,8 +6,9 @@ on the samples without hints (see :mod:`mvg.models.fallback`).
     mvg fallback --guided runs/fmvg/last.pt --unguided runs/none/last.pt --out fallback.pt
 
 The two must be the same network. The result loads like any checkpoint (``mvg eval --ckpt``,
-``mvg reconstruct``, ``--init``); its training config is the guided run's, with the unguided
-network frozen.
+``mvg reconstruct``). It holds weights only, so it is not resumed; to fine-tune it, fine-tune the
+guided checkpoint (``mvg train --init``) and combine again. Its training config is the guided run's
+with the unguided network frozen and ``OUT`` without its suffix as the run folder.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
 
     model, guided = fallback_from_checkpoints(args.guided, args.unguided)
     extra = {"fallback_of": {"guided": str(args.guided), "unguided": str(args.unguided)}}
-    config = fallback_run_config(guided.get("config"), model)
+    config = fallback_run_config(guided.get("config"), model, args.out.with_suffix(""))
     path = save_checkpoint(args.out, model, config=config, extra=extra)
     print(f"checkpoint: {path} ({model.guided_net.name}, guided where a sample has hints)")
     return 0

@@ -10,7 +10,9 @@ one, to the bit, whatever the rest of the batch holds (each network sees only it
 Build one from two checkpoints with :func:`fallback_from_checkpoints` (``mvg fallback`` on the
 command line); it saves, loads and evaluates like any network (``mvg eval --ckpt``). Training it
 trains the guided network on the samples with hints; freeze the unguided one
-(``train.freeze=[unguided_net]``, as :func:`fallback_from_checkpoints`' config sets), whose samples then carry no gradient.
+(``train.freeze=[unguided_net]``, as :func:`fallback_run_config` sets), whose samples then carry no
+gradient: ``mvg.train.train(from_dict(ckpt["config"]), init=path)`` fine-tunes the guided half of a
+saved fallback. On the command line, fine-tune the guided checkpoint and combine again.
 """
 
 from __future__ import annotations
@@ -160,16 +162,19 @@ def fallback_from_checkpoints(guided: str | Path, unguided: str | Path) -> tuple
     return model.eval(), guided_ckpt
 
 
-def fallback_run_config(guided_run: Mapping[str, Any] | None, model: HintFallback) -> dict[str, Any] | None:
+def fallback_run_config(
+    guided_run: Mapping[str, Any] | None, model: HintFallback, out: str | Path
+) -> dict[str, Any] | None:
     """The training config (:func:`mvg.config.to_dict` form) of ``model``: the guided network's run
-    (``guided_run``; its data describe the hints) with the model replaced by the fallback and every
-    weight but the guided network's frozen, so resuming it fine-tunes the guided network only."""
+    (``guided_run``; its data describe the hints) with the model replaced by the fallback, every
+    weight but the guided network's frozen, and ``out`` as the run folder (not the guided run's, so
+    training from it never overwrites that run's checkpoints)."""
     if guided_run is None:
         return None
     run = {k: dict(v) if isinstance(v, Mapping) else v for k, v in guided_run.items()}
     spec = model.config_dict()
     run["model"] = {**run.get("model", {}), "name": spec["name"], "options": spec["config"]}
-    run["train"] = {**run.get("train", {}), "freeze": ["unguided_net"]}
+    run["train"] = {**run.get("train", {}), "freeze": ["unguided_net"], "out": str(out)}
     return run
 
 
