@@ -87,6 +87,10 @@ def test_the_two_networks_must_match_their_roles() -> None:
         HintFallback.Config(guided_model="mvsnet", unguided_model=unguided)
     with pytest.raises(ValueError, match="mvg fallback` builds one"):
         build_model("fallback", guided=True)
+    # The guided network's guidance is the fallback's, whatever stages it guides.
+    staged = build_model("cas_mvsnet", guided=True, guidance={"stages": [2, 3]}).config_dict()
+    cascade = HintFallback(HintFallback.Config(guided_model=staged, unguided_model=other))
+    assert cascade.guidance.stages == (2, 3) and cascade.guidance == cascade.guided_net.guidance
     with pytest.raises(ValueError, match="is a guided model"):
         HintFallback(HintFallback.Config(guided_model=guided, unguided_model=unguided), guided=False)
 

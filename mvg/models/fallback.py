@@ -17,8 +17,8 @@ saved fallback. On the command line, fine-tune the guided checkpoint and combine
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -76,7 +76,7 @@ class HintFallback(MVSModel):
     name: ClassVar[str] = "fallback"
     num_stages: ClassVar[int] = 1
 
-    @dataclass(frozen=True)
+    @dataclasses.dataclass(frozen=True)
     class Config:
         """The two networks, as :meth:`MVSModel.config_dict` specs (same ``name``).
 
@@ -107,13 +107,18 @@ class HintFallback(MVSModel):
     def __init__(self, config: Config, *, guided: bool = True, guidance: GuidanceConfig | None = None) -> None:
         from mvg.models import model_from_config
 
-        # The hints' modulation is the guided network's own (its spec), not an argument.
-        guided_net = model_from_config(config.guided_model)
-        super().__init__(config, guided=True, guidance=guided_net.guidance)
         if not guided:
             raise ValueError("fallback: is a guided model (build it with guided=True)")
-        self.guided_net = guided_net
+        super().__init__(config, guided=True)
+        self.guided_net = model_from_config(config.guided_model)
         self.unguided_net = model_from_config(config.unguided_model)
+        # Specs with every field (an older checkpoint's spec may lack newer defaulted ones).
+        self.config = dataclasses.replace(
+            config, guided_model=self.guided_net.config_dict(), unguided_model=self.unguided_net.config_dict()
+        )
+        # The hints' modulation is the guided network's own (its spec, checked against its own
+        # stages), not an argument.
+        self.guidance = self.guided_net.guidance
 
     def has_hints(self, batch: Mapping[str, Any]) -> torch.Tensor:
         """``[B]`` bool: whether each sample holds at least one hint (a finite depth > 0)."""
@@ -147,19 +152,20 @@ class HintFallback(MVSModel):
 def fallback_from_checkpoints(guided: str | Path, unguided: str | Path) -> tuple[HintFallback, dict[str, Any]]:
     """A :class:`HintFallback` of the networks of two checkpoints (``guided`` trained with hints,
     ``unguided`` without), and the guided checkpoint (its training config describes the data)."""
-    from mvg.checkpoint import load_model
+    from mvg.checkpoint import load_checkpoint, restore_model
 
-    guided_net, guided_ckpt = load_model(guided)
-    unguided_net, _ = load_model(unguided)
-    for path, net, want in ((guided, guided_net, True), (unguided, unguided_net, False)):
-        if net.guided != want:
-            kind = "a guided" if want else "an unguided"
-            raise ValueError(f"{path}: expected {kind} network, got {'a guided' if net.guided else 'an unguided'} {net.name}")
-    config = HintFallback.Config(guided_model=guided_net.config_dict(), unguided_model=unguided_net.config_dict())
-    model = HintFallback(config)
-    model.guided_net.load_state_dict(guided_net.state_dict())
-    model.unguided_net.load_state_dict(unguided_net.state_dict())
-    return model.eval(), guided_ckpt
+    ckpts = []
+    for path, want in ((guided, True), (unguided, False)):
+        ckpt = load_checkpoint(path)
+        spec = ckpt["model"]
+        if bool(spec.get("guided")) != want:
+            kind, got = ("a guided", "an unguided") if want else ("an unguided", "a guided")
+            raise ValueError(f"{path}: expected {kind} network, got {got} {spec.get('name')}")
+        ckpts.append(ckpt)
+    model = HintFallback(HintFallback.Config(guided_model=ckpts[0]["model"], unguided_model=ckpts[1]["model"]))
+    restore_model(model.guided_net, ckpts[0], path=guided)
+    restore_model(model.unguided_net, ckpts[1], path=unguided)
+    return model.eval(), ckpts[0]
 
 
 def fallback_run_config(
