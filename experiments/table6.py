@@ -113,25 +113,24 @@ def rows(
     extra += [copy] + ([copy.continued(copy_longer)] if copy_longer > copy.iters else [])
     extra += [copy_features, copy_fixed]
     if noisy:
-        fixed = continued[1]
-        noisy_row = synth_row(f"{fixed.name.rsplit('-', 1)[0]}-noisy", MODEL, "fmvg", noisy,
-                              "--set", f"data.options.hint_augment={AUGMENT_NOISY}")
+        fixed, stem = continued[1], f"t6-{MODEL}-fmvg"
+        noisy_row = synth_row(f"{stem}-noisy", MODEL, "fmvg", noisy, "--set", f"data.options.hint_augment={AUGMENT_NOISY}")
         # Controls: the same model continued exactly, and restarted like the noisy row (a new
         # optimiser) at its clean 3 %.
-        clean_row = synth_row(f"{fixed.name.rsplit('-', 1)[0]}-restart", MODEL, "fmvg", noisy)
+        clean_row = synth_row(f"{stem}-restart", MODEL, "fmvg", noisy)
         pair = [dataclasses.replace(row, init=fixed.name) for row in (noisy_row, clean_row)]
         # More seeds of the pair (data order and training hints): the differences are small.
-        pair += [
+        seeds = [
             dataclasses.replace(row, name=f"{row.name}-seed{seed}",
                                 train_args=(*row.train_args, "--set", f"train.seed={seed}", "--set", f"data.seed={seed}"))
-            for seed in range(1, noisy_seeds) for row in pair[:2]
+            for seed in range(1, noisy_seeds) for row in pair
         ]  # fmt: skip
-        extra += [fixed.continued(longer + noisy, f"t6-{MODEL}-fmvg-{longer + noisy}"), *pair]
+        extra += [fixed.continued(longer + noisy, f"{stem}-{longer + noisy}"), *pair, *seeds]
     # Fallbacks: the guided model for samples with hints, the unguided one (same steps) for the others.
     unguided = continued[0].name
     extra += [fallback_row(f"t6-{MODEL}-fallback", continued[1].name, unguided)]
     if noisy:
-        extra += [fallback_row(f"t6-{MODEL}-fallback-noisy", f"t6-{MODEL}-fmvg-noisy", unguided)]
+        extra += [fallback_row(f"t6-{MODEL}-fallback-noisy", noisy_row.name, unguided)]
     return base + continued + [dataclasses.replace(warm, init=base[0].name), adapter, *extra]
 
 

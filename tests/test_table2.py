@@ -13,17 +13,18 @@ EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 
 @pytest.fixture(scope="module")
 def table2(tmp_path_factory):
-    """The script as a module, with the synthetic data root stubbed (no scenes are generated)."""
+    """The script as a module, its synthetic data root pointed at an empty temporary folder (the
+    row definitions only name it; no scenes are generated)."""
     sys.path.insert(0, str(EXPERIMENTS))
-    try:
-        import runner
-        import table2
+    import runner
+    import table2
 
-        saved, root = runner.synth_data, str(tmp_path_factory.mktemp("synth"))
-        runner.synth_data = lambda: root
+    saved, root = runner.synth_data, str(tmp_path_factory.mktemp("synth"))
+    runner.synth_data = lambda: root
+    try:
         yield table2
-        runner.synth_data = saved
     finally:
+        runner.synth_data = saved
         sys.path.remove(str(EXPERIMENTS))
 
 
