@@ -279,25 +279,29 @@ def _off_surface(depth, source, dx, dy, *, window, gate, tolerance, spread_facto
             sxz = np.where(take, sxz + wq * ox * z, sxz)
             syz = np.where(take, syz + wq * oy * z, syz)
             szz = np.where(take, szz + wq * z * z, szz)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        mx, my, mz = sx / sw, sy / sw, sz / sw
-        cxx = sxx / sw - mx * mx
-        cxy = sxy / sw - mx * my
-        cyy = syy / sw - my * my
-        cxz = sxz / sw - mx * mz
-        cyz = syz / sw - my * mz
-        czz = szz / sw - mz * mz
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        # Covariances times sw^2 (c_ab = sw s_ab - s_a s_b); the plane's slopes are n / det.
+        cxx = sw * sxx - sx * sx
+        cxy = sw * sxy - sx * sy
+        cyy = sw * syy - sy * sy
+        cxz = sw * sxz - sx * sz
+        cyz = sw * syz - sy * sz
         half = (cxx - cyy) * 0.5
         smallest = (cxx + cyy) * 0.5 - np.sqrt(half * half + cxy * cxy)
         det = cxx * cyy - cxy * cxy
-        plane = (count >= 3) & (smallest >= min_extent) & (det > 0)
-        bx = np.where(plane, (cyy * cxz - cxy * cyz) / det, 0.0)
-        by = np.where(plane, (cxx * cyz - cxy * cxz) / det, 0.0)
-        fit = mz + bx * (dx.astype(np.float64) - mx) + by * (dy.astype(np.float64) - my)
-        residual = np.fmax(czz - bx * cxz - by * cyz, 0.0)  # NaN-ignoring, as Rust's max
-        deviation = np.abs(d64 * fit - 1.0)
-        spread = np.sqrt(residual) / mz
-        off = deviation > tolerance + spread_factor * spread
+        plane = (count >= 3) & (smallest >= min_extent * (sw * sw)) & (det > 0)
+        nx = np.where(plane, cyy * cxz - cxy * cyz, 0.0)
+        ny = np.where(plane, cxx * cyz - cxy * cxz, 0.0)
+        scale = np.where(plane, det, 1.0)
+        # sw * scale times the fitted inverse depth at p's sub-pixel position.
+        scaled = (sz * scale + nx * (sw * dx.astype(np.float64) - sx)
+                  + ny * (sw * dy.astype(np.float64) - sy))
+        error = np.abs(d64 * scaled - sw * scale)
+        norm = sw * scale
+        czz = sw * szz - sz * sz
+        residual = np.fmax(czz - (nx / scale) * cxz - (ny / scale) * cyz, 0.0)  # as Rust's max
+        spread = np.sqrt(residual) / sz
+        off = (~(error <= tolerance * norm)) & (error / norm > tolerance + spread_factor * spread)
     return seen & ((count == 0) | ((count > 0) & off))
 
 

@@ -32,20 +32,21 @@ pub(crate) fn for_each_set_bit(words: &[u64], mut f: impl FnMut(usize)) {
     let mut count = 0;
     for (k, &word) in words.iter().take(GROUP_WORDS).enumerate() {
         let mut word = word;
-        let total = word.count_ones() as usize;
         // At most 64 * 7 + 64 = 512: fits u16.
         let base = (64 * k) as u16;
+        // The word holds `listed` bits: one per non-zero word seen here, plus the loop's.
+        let mut listed = 0;
         for slot in &mut found[count..count + 4] {
             *slot = base + word.trailing_zeros() as u16;
+            listed += usize::from(word != 0);
             word &= word.wrapping_sub(1);
         }
-        let mut next = count + 4;
         while word != 0 {
-            found[next] = base + word.trailing_zeros() as u16;
+            found[count + listed] = base + word.trailing_zeros() as u16;
             word &= word - 1;
-            next += 1;
+            listed += 1;
         }
-        count += total;
+        count += listed;
     }
     for &j in &found[..count] {
         f(usize::from(j));

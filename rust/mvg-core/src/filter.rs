@@ -223,23 +223,95 @@ fn order_disagrees(du: i64, dv: i64, a: [f64; 3], b: [f64; 3]) -> bool {
     (dv > 0 && cy < 0.0) || (dv < 0 && cy > 0.0)
 }
 
-/// Weighted sums of the surface samples `(offset x, offset y, inverse depth z)`, in the order
-/// `w, x, y, z, xx, xy, yy, xz, yz, zz` (e.g. `xz` is the sum of `w * x * z`).
+/// Two f64 lanes, added and multiplied lane by lane: one SSE2 instruction on x86-64 (where
+/// SSE2 is always there), two scalar operations elsewhere; the same bits either way.
+#[derive(Clone, Copy)]
+struct Pair(
+    #[cfg(target_arch = "x86_64")] core::arch::x86_64::__m128d,
+    #[cfg(not(target_arch = "x86_64"))] [f64; 2],
+);
+
+#[cfg(target_arch = "x86_64")]
+impl Pair {
+    #[inline(always)]
+    fn new(a: f64, b: f64) -> Self {
+        // SAFETY (this and the others): SSE2 is part of the x86-64 baseline.
+        Self(unsafe { core::arch::x86_64::_mm_set_pd(b, a) })
+    }
+    #[inline(always)]
+    fn add(self, o: Self) -> Self {
+        Self(unsafe { core::arch::x86_64::_mm_add_pd(self.0, o.0) })
+    }
+    #[inline(always)]
+    fn scale(self, z: f64) -> Self {
+        Self(unsafe { core::arch::x86_64::_mm_mul_pd(self.0, core::arch::x86_64::_mm_set1_pd(z)) })
+    }
+    /// `(self.0, o.0)`: the first lanes of both.
+    #[inline(always)]
+    fn firsts(self, o: Self) -> Self {
+        Self(unsafe { core::arch::x86_64::_mm_unpacklo_pd(self.0, o.0) })
+    }
+    #[inline(always)]
+    fn lanes(self) -> [f64; 2] {
+        let mut out = [0.0; 2];
+        unsafe { core::arch::x86_64::_mm_storeu_pd(out.as_mut_ptr(), self.0) };
+        out
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+impl Pair {
+    #[inline(always)]
+    fn new(a: f64, b: f64) -> Self {
+        Self([a, b])
+    }
+    #[inline(always)]
+    fn add(self, o: Self) -> Self {
+        Self([self.0[0] + o.0[0], self.0[1] + o.0[1]])
+    }
+    #[inline(always)]
+    fn scale(self, z: f64) -> Self {
+        Self([self.0[0] * z, self.0[1] * z])
+    }
+    #[inline(always)]
+    fn firsts(self, o: Self) -> Self {
+        Self([self.0[0], o.0[0]])
+    }
+    #[inline(always)]
+    fn lanes(self) -> [f64; 2] {
+        self.0
+    }
+}
+
+impl Default for Pair {
+    fn default() -> Self {
+        Self::new(0.0, 0.0)
+    }
+}
+
+/// Weighted sums of the surface samples `(offset x, offset y, inverse depth z)`, in lane pairs
+/// `(w, x), (y, xx), (xy, yy)` and `(z, xz), (yz, zz)` (e.g. `xz` is the sum of `w * x * z`).
+/// Each sum adds its terms in sample order, so pairing them changes no bit.
 #[derive(Default)]
 struct Moments {
     count: u32,
-    sums: [f64; 10],
+    offsets: [Pair; 3],
+    depths: [Pair; 2],
 }
 
-/// The terms of a surface sample that depend on its offset `(ox, oy)` and weight `w` alone:
-/// `w, w ox, w oy, (w ox) ox, (w ox) oy, (w oy) oy`, computed once per offset.
-#[derive(Debug, Clone, Copy)]
-struct OffsetTerms([f64; 6]);
+/// The terms of a surface sample that depend on its offset `(ox, oy)` and weight `w` alone,
+/// paired as `(w, w ox), (w oy, (w ox) ox), ((w ox) oy, (w oy) oy)`, computed once per offset.
+#[derive(Clone, Copy)]
+struct OffsetTerms([Pair; 3]);
 
 impl OffsetTerms {
     fn new(w: f64, ox: f64, oy: f64) -> Self {
         let (wx, wy) = (w * ox, w * oy);
-        Self([w, wx, wy, wx * ox, wx * oy, wy * oy])
+        Self([
+            Pair::new(w, wx),
+            Pair::new(wy, wx * ox),
+            Pair::new(wx * oy, wy * oy),
+        ])
     }
 }
 
@@ -248,12 +320,14 @@ impl Moments {
     #[inline(always)]
     fn add(&mut self, terms: &OffsetTerms, z: f64) {
         self.count += 1;
-        let [w, wx, wy, wxx, wxy, wyy] = terms.0;
-        let wz = w * z;
-        let terms = [w, wx, wy, wz, wxx, wxy, wyy, wx * z, wy * z, wz * z];
-        for (s, t) in self.sums.iter_mut().zip(terms) {
-            *s += t;
-        }
+        let [a, b, c] = terms.0;
+        self.offsets[0] = self.offsets[0].add(a);
+        self.offsets[1] = self.offsets[1].add(b);
+        self.offsets[2] = self.offsets[2].add(c);
+        // (w z, wx z), then (wy z, (w z) z).
+        let first = a.scale(z);
+        self.depths[0] = self.depths[0].add(first);
+        self.depths[1] = self.depths[1].add(b.firsts(first).scale(z));
     }
 
     /// Relative disagreement `|d_p * fit(p) - 1|` of depth `dp` at offset `(dx, dy)` from the
@@ -261,63 +335,94 @@ impl Moments {
     #[cfg(test)]
     fn deviation(&self, dp: f64, dx: f64, dy: f64, min_extent: f64) -> (f64, f64) {
         let fit = self.fit(dp, dx, dy, min_extent);
-        (fit.deviation, fit.spread())
+        (fit.deviation(), fit.spread())
     }
 
-    /// The fit at depth `dp`, offset `(dx, dy)` from the window centre: its relative
-    /// disagreement with `dp`, and what [`Fit::spread`] needs. Needs `count > 0`.
+    /// The fit at depth `dp`, offset `(dx, dy)` from the window centre (see [`Fit`]). Needs
+    /// `count > 0`.
+    ///
+    /// Without a division: the weighted covariances are kept multiplied by `w^2` (`c_ab =
+    /// w ab - a b`), which leaves the plane's slopes `(n_x, n_y) / det` unchanged, and the fitted
+    /// inverse depth is kept multiplied by `w det` (`w` alone for the mean). Only a hint outside
+    /// the tolerance ([`Fit::within`]) needs the divisions of [`Fit::deviation`] and
+    /// [`Fit::spread`].
     #[inline(always)]
     fn fit(&self, dp: f64, dx: f64, dy: f64, min_extent: f64) -> Fit {
-        let [w, x, y, z, xx, xy, yy, xz, yz, zz] = self.sums;
-        let (mx, my, mz) = (x / w, y / w, z / w);
-        let cxx = xx / w - mx * mx;
-        let cxy = xy / w - mx * my;
-        let cyy = yy / w - my * my;
-        let cxz = xz / w - mx * mz;
-        let cyz = yz / w - my * mz;
+        let ([w, x], [y, xx], [xy, yy]) = (
+            self.offsets[0].lanes(),
+            self.offsets[1].lanes(),
+            self.offsets[2].lanes(),
+        );
+        let ([z, xz], [yz, zz]) = (self.depths[0].lanes(), self.depths[1].lanes());
+        let cxx = w * xx - x * x;
+        let cxy = w * xy - x * y;
+        let cyy = w * yy - y * y;
+        let cxz = w * xz - x * z;
+        let cyz = w * yz - y * z;
         let half = (cxx - cyy) * 0.5;
         let smallest = (cxx + cyy) * 0.5 - (half * half + cxy * cxy).sqrt();
         let det = cxx * cyy - cxy * cxy;
-        let (bx, by) = if self.count >= 3 && smallest >= min_extent && det > 0.0 {
-            ((cyy * cxz - cxy * cyz) / det, (cxx * cyz - cxy * cxz) / det)
+        let plane = self.count >= 3 && smallest >= min_extent * (w * w) && det > 0.0;
+        let (nx, ny, scale) = if plane {
+            (cyy * cxz - cxy * cyz, cxx * cyz - cxy * cxz, det)
         } else {
-            (0.0, 0.0)
+            (0.0, 0.0, 1.0)
         };
-        let fit = mz + bx * (dx - mx) + by * (dy - my);
+        // `w * scale` times the fitted inverse depth at p.
+        let scaled = z * scale + nx * (w * dx - x) + ny * (w * dy - y);
         Fit {
-            deviation: (dp * fit - 1.0).abs(),
+            error: (dp * scaled - w * scale).abs(),
+            norm: w * scale,
             w,
+            z,
             zz,
-            mz,
-            bx,
-            by,
+            nx,
+            ny,
+            scale,
             cxz,
             cyz,
         }
     }
 }
 
-/// A fit of [`Moments::fit`]: `deviation` is `|d_p * fit(p) - 1|`; the rest is what its
+/// A fit of [`Moments::fit`]: `error / norm` is `|d_p * fit(p) - 1|`; the rest is what its
 /// spread needs, computed only when asked ([`Fit::spread`]).
 struct Fit {
-    deviation: f64,
+    error: f64,
+    norm: f64,
     w: f64,
+    z: f64,
     zz: f64,
-    mz: f64,
-    bx: f64,
-    by: f64,
+    nx: f64,
+    ny: f64,
+    scale: f64,
     cxz: f64,
     cyz: f64,
 }
 
 impl Fit {
-    /// The fit's weighted RMS residual relative to the mean inverse depth (>= 0, inf or NaN).
+    /// Whether `error <= tolerance * norm`, i.e. the deviation is within `tolerance`, without
+    /// dividing (the test a hint must fail before [`Fit::deviation`] is compared).
+    #[inline(always)]
+    fn within(&self, tolerance: f64) -> bool {
+        self.error <= tolerance * self.norm
+    }
+
+    /// The relative disagreement `|d_p * fit(p) - 1|`.
+    #[inline(always)]
+    fn deviation(&self) -> f64 {
+        self.error / self.norm
+    }
+
+    /// The fit's weighted RMS residual relative to the mean inverse depth (>= 0, inf or NaN):
+    /// `sqrt(c_zz - b_x c_xz - b_y c_yz) / z` with the `w^2`-scaled covariances.
     #[inline(always)]
     fn spread(&self) -> f64 {
-        let czz = self.zz / self.w - self.mz * self.mz;
+        let czz = self.w * self.zz - self.z * self.z;
+        let (bx, by) = (self.nx / self.scale, self.ny / self.scale);
         // `f64::max` ignores a NaN operand (numpy's `fmax`).
-        let residual = (czz - self.bx * self.cxz - self.by * self.cyz).max(0.0);
-        residual.sqrt() / self.mz
+        let residual = (czz - bx * self.cxz - by * self.cyz).max(0.0);
+        residual.sqrt() / self.z
     }
 }
 
@@ -402,19 +507,20 @@ impl Sweep {
 fn gather(refs: &Sweep, (u0, u1): (usize, usize), out: &mut [u32]) -> usize {
     let mut count = 0;
     for (u, mut word) in refs.band.words(refs.lo, (u0, u1)) {
-        let total = word.count_ones() as usize;
         let column = ((u - u0) as u32) << 6;
+        // The column holds `listed` hints: one per non-zero word seen here, plus the loop's.
+        let mut listed = 0;
         for slot in &mut out[count..count + 2] {
             *slot = column | (word.trailing_zeros() & 63);
+            listed += usize::from(word != 0);
             word &= word.wrapping_sub(1);
         }
-        let mut next = count + 2;
         while word != 0 {
-            out[next] = column | word.trailing_zeros();
+            out[count + listed] = column | word.trailing_zeros();
             word &= word - 1;
-            next += 1;
+            listed += 1;
         }
-        count += total;
+        count += listed;
     }
     count
 }
@@ -647,13 +753,10 @@ impl Clean<'_, '_> {
             return true;
         }
         let fit = m.fit(dp, f64::from(hit.dx), f64::from(hit.dy), s.min_extent);
-        // The bound `tolerance + spread_factor * spread` is at least `tolerance` (the factor
-        // is >= 0 and finite, the spread >= 0, inf or NaN, and a NaN bound keeps p too), so a
-        // deviation within the tolerance keeps p whatever the spread: it is not computed.
-        if fit.deviation <= s.tolerance {
-            return false;
-        }
-        fit.deviation > s.tolerance + s.spread_factor * fit.spread()
+        // p is removed when it is outside the tolerance and outside the widened bound
+        // `tolerance + spread_factor * spread` (a NaN bound keeps p); most hints are within
+        // the tolerance, found without a division.
+        !fit.within(s.tolerance) && fit.deviation() > s.tolerance + s.spread_factor * fit.spread()
     }
 
     /// Pixels removed among the hints of rows `rows`, row by row.
