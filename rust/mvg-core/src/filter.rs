@@ -498,33 +498,6 @@ impl Sweep {
     }
 }
 
-/// Lists the hints of `refs` in the columns `u0 .. u1` (at most 63) into `out`, column by
-/// column and top to bottom, as `(u - u0) << 6 | k` for the hint at column `u` and row
-/// `refs.lo + k`; returns how many. `out` needs room for them plus 2: each column's first two
-/// are written unconditionally (a slot past the count is overwritten or ignored), so that the
-/// loop over a column's hints rarely runs.
-#[inline]
-fn gather(refs: &Sweep, (u0, u1): (usize, usize), out: &mut [u32]) -> usize {
-    let mut count = 0;
-    for (u, mut word) in refs.band.words(refs.lo, (u0, u1)) {
-        let column = ((u - u0) as u32) << 6;
-        // The column holds `listed` hints: one per non-zero word seen here, plus the loop's.
-        let mut listed = 0;
-        for slot in &mut out[count..count + 2] {
-            *slot = column | (word.trailing_zeros() & 63);
-            listed += usize::from(word != 0);
-            word &= word.wrapping_sub(1);
-        }
-        while word != 0 {
-            out[count + listed] = column | word.trailing_zeros();
-            word &= word - 1;
-            listed += 1;
-        }
-        count += listed;
-    }
-    count
-}
-
 /// Columns `(start, end)` of the `2 r + 1` wide window around column `u` of a map `width` wide.
 #[inline]
 fn columns(u: usize, r: usize, width: usize) -> (usize, usize) {
@@ -720,34 +693,37 @@ impl Clean<'_, '_> {
     }
 
     /// The surface test on the projected hint `hit`, with `refs` holding the reference hints
-    /// of the window's rows (see the module docs); `scratch` holds at least
-    /// [`gather`]'s entries. Samples are summed column by column, top to bottom, as in the
-    /// numpy reference.
-    fn off_surface(&self, hit: &Hit, s: &SurfaceParams, refs: &Sweep, scratch: &mut [u32]) -> bool {
+    /// of the window's rows (see the module docs). Samples are summed column by column, top
+    /// to bottom, as in the numpy reference.
+    fn off_surface(&self, hit: &Hit, s: &SurfaceParams, refs: &Sweep) -> bool {
         let w = self.map.width;
         let (up, vp) = (hit.col as usize, hit.row as usize);
         let dp = f64::from(hit.z);
         let r = refs.r;
         let (u0, u1) = columns(up, r, w);
-        let count = gather(refs, (u0, u1), scratch);
-        if count == 0 {
-            return false;
-        }
         // Bit k of a band word is row refs.lo + k, at offset k + top - r from p.
         let top = refs.lo + r - vp;
         let mut m = Moments::default();
-        for &entry in &scratch[..count] {
-            let (uq, k) = (u0 + (entry >> 6) as usize, (entry & 63) as usize);
-            // The f64 depth and inverse depth of the reference hint (see [`Sweep`]).
-            let [zq, inverse] = refs.sample(refs.lo + k, uq);
-            // `max(d_p, d_q)`: both are finite, and f64::from(f32) is exact and monotonic,
-            // so this is the f64 of the f32 maximum.
-            let far = if zq > dp { zq } else { dp };
-            if (dp - zq).abs() <= s.gate * far {
-                // Offset (uq - up, k + top - r).
-                let terms = &self.offset_terms[(uq + r - up) * s.window + k + top];
-                m.add(terms, inverse);
+        let mut seen = false;
+        for (uq, mut word) in refs.band.words(refs.lo, (u0, u1)) {
+            seen = true;
+            let column = &self.offset_terms[(uq + r - up) * s.window + top..];
+            while word != 0 {
+                let k = word.trailing_zeros() as usize;
+                word &= word - 1;
+                // The f64 depth and inverse depth of the reference hint (see [`Sweep`]).
+                let [zq, inverse] = refs.sample(refs.lo + k, uq);
+                // `max(d_p, d_q)`: both are finite, and f64::from(f32) is exact and monotonic,
+                // so this is the f64 of the f32 maximum.
+                let far = if zq > dp { zq } else { dp };
+                if (dp - zq).abs() <= s.gate * far {
+                    // Offset (uq - up, k + top - r).
+                    m.add(&column[k], inverse);
+                }
             }
+        }
+        if !seen {
+            return false;
         }
         if m.count == 0 {
             return true;
@@ -765,8 +741,6 @@ impl Clean<'_, '_> {
         let surface = self.params.surface;
         let mut refs = Sweep::new(w, surface.map_or(0, |s| s.window / 2), rows.start);
         let mut removed = Vec::new();
-        let side = surface.map_or(0, |s| s.window);
-        let mut scratch = vec![0u32; side * side + 2];
         let mut minima = Minima::new(w, self.params.window / 2, rows.start);
         for v in rows {
             if surface.is_some() {
@@ -780,7 +754,7 @@ impl Clean<'_, '_> {
             }
             for hit in winners {
                 if self.occluded(hit, &minima)
-                    || surface.is_some_and(|s| self.off_surface(hit, &s, &refs, &mut scratch))
+                    || surface.is_some_and(|s| self.off_surface(hit, &s, &refs))
                 {
                     removed.push(hit.pixel(w) as u32);
                 }
