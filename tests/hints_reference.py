@@ -293,11 +293,11 @@ def _off_surface(depth, source, dx, dy, *, window, gate, tolerance, spread_facto
         nx = np.where(plane, cyy * cxz - cxy * cyz, 0.0)
         ny = np.where(plane, cxx * cyz - cxy * cxz, 0.0)
         scale = np.where(plane, det, 1.0)
-        # sw * scale times the fitted inverse depth at p's sub-pixel position.
+        # norm times the fitted inverse depth at p's sub-pixel position.
+        norm = sw * scale
         scaled = (sz * scale + nx * (sw * dx.astype(np.float64) - sx)
                   + ny * (sw * dy.astype(np.float64) - sy))
-        error = np.abs(d64 * scaled - sw * scale)
-        norm = sw * scale
+        error = np.abs(d64 * scaled - norm)
         czz = sw * szz - sz * sz
         residual = np.fmax(czz - (nx / scale) * cxz - (ny / scale) * cyz, 0.0)  # as Rust's max
         spread = np.sqrt(residual) / sz

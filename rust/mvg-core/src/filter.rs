@@ -368,11 +368,12 @@ impl Moments {
         } else {
             (0.0, 0.0, 1.0)
         };
-        // `w * scale` times the fitted inverse depth at p.
+        // `norm` times the fitted inverse depth at p.
+        let norm = w * scale;
         let scaled = z * scale + nx * (w * dx - x) + ny * (w * dy - y);
         Fit {
-            error: (dp * scaled - w * scale).abs(),
-            norm: w * scale,
+            error: (dp * scaled - norm).abs(),
+            norm,
             w,
             z,
             zz,
