@@ -22,6 +22,7 @@ _SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "reconstruct": ("reconstruct", "depth for every view of a scene, fused into a coloured point cloud"),
     "fallback": ("fallback", "combine a guided and an unguided checkpoint: unguided where a sample has no hints"),
     "sfm": ("sfm", "turn photos (or a COLMAP model) into an mvg scene with SfM-point hints"),
+    "import-weights": ("import_weights", "convert an upstream network's published checkpoint into an mvg checkpoint"),
 }
 
 log = logging.getLogger("mvg")
