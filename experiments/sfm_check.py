@@ -43,6 +43,7 @@ if str(REPO_ROOT) not in sys.path:  # run from a source tree without an install
     sys.path.insert(0, str(REPO_ROOT))
 
 from mvg.data.io import read_cam_file, read_image, read_pair_file, read_sparse_points  # noqa: E402
+from mvg.extras import require  # noqa: E402
 from mvg.fsutil import atomic_write_text  # noqa: E402
 from mvg.sfm import SfmOptions, sfm_scene_from_images  # noqa: E402
 
@@ -99,7 +100,7 @@ def project(points: np.ndarray, intrinsics: np.ndarray, cam_from_world: np.ndarr
 
 
 def check_dataset(dataset: Dataset, data_root: Path, out: Path, threads: int | None, *, refine_principal_point: bool = False) -> dict:
-    import pycolmap
+    pycolmap = require("pycolmap", extra="sfm", command="experiments/sfm_check.py")
 
     data = data_root / dataset.folder
     scene = out / dataset.name

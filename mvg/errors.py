@@ -36,4 +36,12 @@ class CheckpointError(MvgError, ValueError):
     """A checkpoint cannot be loaded (missing, corrupt, or of another model)."""
 
 
-__all__ = ["CheckpointError", "DataError", "MvgError"]
+class MissingDependencyError(MvgError, ImportError):
+    """An optional package that a command needs is not installed (see :func:`mvg.extras.require`).
+
+    The message names the command, the package and the ``pip install`` line of the extra that
+    provides it.
+    """
+
+
+__all__ = ["CheckpointError", "DataError", "MissingDependencyError", "MvgError"]

@@ -17,8 +17,10 @@ Conventions. COLMAP puts the centre of the top-left pixel at ``(0.5, 0.5)``; mvg
 way out (:func:`mvg.geometry.crop_intrinsics` with a half-pixel crop). COLMAP's
 ``cam_from_world`` is mvg's ``cam_from_world`` (x right, y down, z forward).
 
-``pycolmap`` is imported inside the functions that need it, so ``import mvg.sfm`` works (and
-the pure-numpy parts are usable) without it.
+``pycolmap`` (the ``sfm`` extra: ``pip install 'mvg[sfm]'``) is imported inside the functions that
+need it, through :func:`mvg.extras.require`, so ``import mvg.sfm`` works (and the pure-numpy parts
+are usable) without it, and a function that needs it raises
+:class:`mvg.errors.MissingDependencyError` before writing anything.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from tqdm.auto import tqdm
 
 from mvg.data.io import SparsePoints, ViewPair, read_image, write_cam_file, write_image, write_pair_file, write_sparse_points
 from mvg.errors import DataError
+from mvg.extras import require
 from mvg.fsutil import atomic_write_bytes, atomic_write_text
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -531,10 +534,15 @@ def write_scene(
 # --------------------------------------------------------------------------------------------
 
 
+def _pycolmap() -> Any:  # -> the pycolmap module
+    """Import pycolmap, or raise :class:`mvg.errors.MissingDependencyError` naming ``mvg sfm``."""
+    return require("pycolmap", extra="sfm", command="mvg sfm")
+
+
 @contextlib.contextmanager
 def _quiet_colmap() -> Iterator[None]:
     """Silence COLMAP's own (glog) INFO lines unless mvg logs at DEBUG."""
-    import pycolmap
+    pycolmap = _pycolmap()
 
     previous = pycolmap.logging.minloglevel
     if not log.isEnabledFor(logging.DEBUG):
@@ -562,7 +570,7 @@ def _match(database_path: Path, work_dir: Path, options: SfmOptions, num_images:
 
     The pairs are generated here and matched in chunks, so that a progress bar can follow.
     """
-    import pycolmap
+    pycolmap = _pycolmap()
 
     matcher = options.matcher
     if matcher == "auto":
@@ -614,7 +622,7 @@ def _match(database_path: Path, work_dir: Path, options: SfmOptions, num_images:
 
 def _map(database_path: Path, image_dir: Path, sparse_dir: Path, options: SfmOptions, num_images: int) -> pycolmap.Reconstruction:
     """Incremental mapping; returns the model with the most registered images (or raises)."""
-    import pycolmap
+    pycolmap = _pycolmap()
 
     pipeline = pycolmap.IncrementalPipelineOptions()
     pipeline.num_threads = _num_threads(options)
@@ -664,7 +672,7 @@ def reconstruct_images(image_dir: str | Path, work_dir: str | Path, options: Sfm
     Raises:
         DataError: fewer than 2 images, or no model could be built.
     """
-    import pycolmap
+    pycolmap = _pycolmap()
 
     image_dir, work_dir = Path(image_dir), Path(work_dir)
     names = list_images(image_dir)
@@ -708,7 +716,7 @@ def load_colmap_model(model_dir: str | Path) -> pycolmap.Reconstruction:
     Raises:
         DataError: no model there, or it cannot be read.
     """
-    import pycolmap
+    pycolmap = _pycolmap()
 
     model_dir = Path(model_dir)
     if not model_dir.is_dir():
@@ -743,7 +751,7 @@ def undistort_reconstruction(
     Raises:
         DataError: a registered image is missing from ``image_dir``.
     """
-    import pycolmap
+    pycolmap = _pycolmap()
 
     image_dir, work_dir = Path(image_dir), Path(work_dir)
     names = sorted(image.name for image in reconstruction.images.values() if image.has_pose)
@@ -797,6 +805,7 @@ def sfm_scene_from_images(
 
     The COLMAP database and the (distorted) model are kept in ``scene/colmap``.
     """
+    _pycolmap()  # a missing pycolmap is reported before the scene folder is touched
     image_dir, scene = Path(image_dir), Path(scene)
     names = list_images(image_dir)
     fresh = not scene.exists()
@@ -820,6 +829,7 @@ def sfm_scene_from_colmap(
     overwrite: bool = False,
 ) -> SfmSummary:
     """An existing COLMAP model (text or binary) and its photos -> an mvg scene in ``scene``."""
+    _pycolmap()  # a missing pycolmap is reported before the scene folder is touched
     image_dir, scene = Path(image_dir), Path(scene)
     if not image_dir.is_dir():
         raise NotADirectoryError(f"images: {image_dir} is not a folder")

@@ -92,8 +92,15 @@ def _options(args: argparse.Namespace):  # -> mvg.sfm.SfmOptions
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``mvg sfm``; prints a summary table and returns 0."""
+    """Run ``mvg sfm``; prints a summary table and returns 0.
+
+    Without pycolmap it raises :class:`mvg.errors.MissingDependencyError` (``mvg sfm: error: ...``,
+    exit status 2) before anything is written.
+    """
+    from mvg.extras import require
     from mvg.sfm import sfm_scene_from_colmap, sfm_scene_from_images
+
+    require("pycolmap", extra="sfm", command="mvg sfm")
 
     options = _options(args)
     if args.colmap is not None:
