@@ -11,7 +11,8 @@ For D2HC-RMVSNet it measures the default (slice checkpointing) at the full plane
 baseline, the same step without checkpointing at ``--baseline-depths`` planes (16 and 32 by default),
 extrapolated linearly to the full count (autograd keeps every slice's activations, so memory grows
 linearly with the planes); ``--full-baseline`` runs that baseline at the full count instead (over
-10 GB). Anchor: the authors' D2HC-RMVSNet needs 14.6 GB for one training step at 512x640.
+10 GB). Every number printed is measured in this run; the authors' network is not measured, so no
+number of theirs is printed.
 """
 
 from __future__ import annotations
@@ -31,10 +32,6 @@ import torch
 from mvg.models import MODELS, build_model
 
 LOG = logging.getLogger("bench.train_memory")
-
-#: Authors' D2HC-RMVSNet, one training step at 512x640 (GB).
-ANCHOR_D2HC_GB = 14.6
-
 
 def _rss_gb() -> float:
     """Peak RSS of this process so far, in GB (Linux reports kB)."""
@@ -134,11 +131,7 @@ def main(argv: list[str] | None = None) -> int:
             per_plane = (r1["peak_gb"] - r0["peak_gb"]) / max(d1 - d0, 1)
             estimate = r1["peak_gb"] + per_plane * (args.num_depths - d1)
             print(f"{model} no checkpointing, extrapolated to {args.num_depths} planes: {estimate:.2f} GB ({per_plane * 1024:.0f} MB per plane)")
-        print(
-            f"{model}: checkpointing {full['peak_gb']:.2f} GB vs {estimate:.2f} GB without "
-            f"({estimate / full['peak_gb']:.1f}x); authors' network {ANCHOR_D2HC_GB} GB "
-            f"({ANCHOR_D2HC_GB / full['peak_gb']:.1f}x ours)"
-        )
+        print(f"{model}: checkpointing {full['peak_gb']:.2f} GB vs {estimate:.2f} GB without ({estimate / full['peak_gb']:.1f}x)")
     return 0
 
 
