@@ -1,0 +1,209 @@
+"""``mvg import-weights --format mvsnet_pytorch``: the imported network reproduces upstream's.
+
+The fixture (``tests/fixtures/upstream/mvsnet_pytorch.pt``, made by ``make_mvsnet_pytorch.py``
+from xy-guo/MVSNet_pytorch at the commit it records) holds upstream's seeded real-width state dict
+(``module.`` keys), a 3-view 64x64 input in mvg's conventions and upstream's eval-mode outputs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from mvg.cli import main as cli_main
+from mvg.checkpoint import load_model
+from mvg.errors import CheckpointError
+from mvg.models.common import upsample_map
+from mvg.models.costvolume import regress_depth
+from mvg.weights import FORMATS, build_imported, format_module, import_weights
+from mvg.weights import mvsnet_pytorch as fmt
+from mvg.weights.common import strip_prefixes
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "upstream" / "mvsnet_pytorch.pt"
+RTOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def fixture() -> dict:
+    return torch.load(FIXTURE, map_location="cpu", weights_only=True)
+
+
+def upstream_checkpoint(fixture: dict, path: Path, state: dict | None = None) -> Path:
+    """Write ``state`` (default: the fixture's) as upstream's train.py saves it."""
+    state = fixture["state_dict"] if state is None else state
+    model = {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+    torch.save({"epoch": 14, "model": model, "optimizer": {"state": {}, "param_groups": []}}, path)
+    return path
+
+
+def mvg_batch(fixture: dict) -> dict:
+    inputs = fixture["inputs"]
+    batch = {k: inputs[k] for k in ("intrinsics", "cam_from_world", "depth_values", "depth_min", "depth_max")}
+    batch["images"] = inputs["images_u8"].float() / 255.0
+    return batch
+
+
+def run_with_cost(model: torch.nn.Module, batch: dict) -> tuple[dict, torch.Tensor]:
+    """The outputs and the regularised cost ``[B, D, h, w]``."""
+    costs = []
+    handle = model.regularizer.register_forward_hook(lambda m, i, o: costs.append(o))
+    try:
+        with torch.no_grad():
+            outputs = model.eval()(batch)
+    finally:
+        handle.remove()
+    return outputs, costs[0]
+
+
+def assert_close_rel(actual: torch.Tensor, expected: torch.Tensor, rtol: float = RTOL) -> None:
+    scale = expected.abs().max().clamp_min(1e-12)
+    err = float((actual - expected).abs().max() / scale)
+    assert err < rtol, f"max relative difference {err:.3g} >= {rtol}"
+
+
+def check_outputs(model: torch.nn.Module, fixture: dict) -> None:
+    batch = mvg_batch(fixture)
+    outputs, cost = run_with_cost(model, batch)
+    depth = fixture["outputs"]["depth"]
+    confidence = fixture["outputs"]["photometric_confidence"]
+    # Upstream's depth is at 1/4 resolution: mvg's stage "4"; mvg's "depth" is its x4 upsampling.
+    assert outputs["stage_depths"]["4"].shape == depth.shape
+    assert_close_rel(outputs["stage_depths"]["4"], depth)
+    assert_close_rel(outputs["depth"], upsample_map(depth, tuple(batch["images"].shape[-2:])))
+    assert_close_rel(outputs["stage_depths"]["1"], outputs["depth"], rtol=1e-7)
+    # Confidence at 1/4 (recomputed from the regularised cost, as forward does) and upsampled.
+    quarter = regress_depth(cost, batch["depth_values"]).confidence
+    assert_close_rel(quarter, confidence)
+    assert_close_rel(outputs["confidence"], upsample_map(confidence, tuple(batch["images"].shape[-2:])))
+
+
+def test_fixture_is_meaningful(fixture):
+    """The fixture records its upstream commit and its outputs are neither flat nor one-hot."""
+    assert fixture["upstream"]["commit"] == fmt.SOURCE["commit"]
+    assert FIXTURE.stat().st_size < 1_000_000
+    depth, confidence = fixture["outputs"]["depth"], fixture["outputs"]["photometric_confidence"]
+    values = fixture["inputs"]["depth_values"]
+    assert float(depth.std()) > 0.1 * float(values[0, -1] - values[0, 0])
+    assert float(confidence.min()) < 0.5 < float(confidence.max()) < 0.999
+    assert all(k.startswith("module.") for k in fixture["state_dict"])
+
+
+def test_import_reproduces_upstream_outputs(fixture, tmp_path):
+    """From a file in upstream's checkpoint layout, through the whole import path."""
+    ckpt = upstream_checkpoint(fixture, tmp_path / "model_000014.ckpt")
+    model = import_weights(ckpt, "mvsnet_pytorch")
+    assert model.name == "mvsnet" and not model.guided
+    assert model.config.loss_stage == "4" and model.config.num_depths is None
+    check_outputs(model, fixture)
+
+
+def test_conversion_rewrites_the_last_convolution_exactly(fixture):
+    """Negated weights, dropped bias: the cost is minus upstream's score up to one constant per
+    pixel, which is what the softmax cancels."""
+    state = strip_prefixes(fixture["state_dict"])
+    converted = fmt.convert(state)
+    assert torch.equal(converted["regularizer.prob.weight"], -state["cost_regularization.prob.weight"])
+    assert float(state["cost_regularization.prob.bias"].abs().max()) > 0
+    assert not any("prob.bias" in k for k in converted)
+    assert len(converted) == len(state) - 1
+
+
+def test_guided_import_without_hints_is_upstream(fixture):
+    model = build_imported(strip_prefixes(fixture["state_dict"]), "mvsnet_pytorch", guided=True)
+    assert model.guided
+    check_outputs(model, fixture)
+
+
+def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
+    ckpt = upstream_checkpoint(fixture, tmp_path / "model_000014.ckpt")
+    out = tmp_path / "imported.pt"
+    argv = ["import-weights", "--format", "mvsnet_pytorch", "--ckpt", str(ckpt), "--out", str(out)]
+    assert cli_main(argv) == 0
+    assert "mvsnet" in capsys.readouterr().out
+    model, checkpoint = load_model(out)
+    assert checkpoint["extra"]["imported_from"]["source"]["commit"] == fmt.SOURCE["commit"]
+    check_outputs(model, fixture)
+
+
+def _error(state: dict, format: str = "mvsnet_pytorch") -> str:
+    with pytest.raises(CheckpointError) as info:
+        build_imported(state, format)
+    return str(info.value)
+
+
+def test_missing_key_is_named(fixture):
+    state = strip_prefixes(fixture["state_dict"])
+    del state["cost_regularization.conv4.bn.running_var"]
+    message = _error(state)
+    assert "missing" in message and "regularizer.down2.1.1.running_var" in message
+
+
+def test_unknown_key_is_named(fixture):
+    state = strip_prefixes(fixture["state_dict"])
+    state["cost_regularization.conv12.conv.weight"] = torch.zeros(8, 8, 3, 3, 3)
+    message = _error(state)
+    assert "unknown keys" in message and "cost_regularization.conv12.conv.weight" in message
+
+
+def test_wrong_shape_is_named(fixture):
+    state = strip_prefixes(fixture["state_dict"])
+    state["feature.conv5.conv.weight"] = torch.zeros(32, 16, 3, 3)
+    message = _error(state)
+    assert "wrong shapes" in message and "feature.layers.5.0.weight" in message and "[32, 16, 3, 3]" in message
+
+
+def test_refine_checkpoint_is_refused_with_the_reason(fixture):
+    """refine=True cannot run upstream (the fixture records its error), so there is nothing to import."""
+    assert fixture["refine"]["error"], "upstream's refine=True ran: the format must support it"
+    state = strip_prefixes(fixture["state_dict"])
+    state.update({k: torch.zeros(shape) for k, shape in fixture["refine"]["shapes"].items()})
+    assert fmt.matches(state)
+    message = _error(state)
+    assert "refine_network.conv1.bn.bias" in message and "refine=True" in message
+
+
+def test_cli_writes_nothing_on_error(fixture, tmp_path, capsys):
+    state = dict(fixture["state_dict"])
+    del state["module.feature.conv0.bn.weight"]
+    ckpt = upstream_checkpoint(fixture, tmp_path / "broken.ckpt", state)
+    out = tmp_path / "imported.pt"
+    argv = ["import-weights", "--format", "mvsnet_pytorch", "--ckpt", str(ckpt), "--out", str(out)]
+    assert cli_main(argv) != 0
+    assert "feature.layers.0.1.weight" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == [ckpt]
+
+
+def test_not_this_format_is_refused(fixture):
+    """Keys of another network (a cascade's) are not taken for MVSNet_pytorch's."""
+    state = {f"stage1.{k}": v for k, v in strip_prefixes(fixture["state_dict"]).items()}
+    assert not fmt.matches(state)
+    assert "not a 'mvsnet_pytorch' checkpoint" in _error(state)
+
+
+def _other_formats() -> list[str]:
+    found = []
+    for name in FORMATS:
+        if name == "mvsnet_pytorch":
+            continue
+        try:
+            format_module(name)
+        except ModuleNotFoundError:
+            continue
+        found.append(name)
+    return found
+
+
+def test_other_format_names_this_one(fixture):
+    """An MVSNet_pytorch checkpoint imported as another format names 'mvsnet_pytorch'."""
+    others = _other_formats()
+    if not others:
+        pytest.skip("no other format module is installed to try")
+    state = strip_prefixes(fixture["state_dict"])
+    for name in others:
+        if format_module(name).matches(set(state)):
+            continue  # a format that shares these key names (none should)
+        assert "look like format 'mvsnet_pytorch'" in _error(state, name), name
