@@ -4,7 +4,8 @@ Every row is trained with ``mvg train`` into ``$MVG_RUNS/<row>`` (default ``runs
 repository, git-ignored) and resumed with ``--resume`` when a ``last.pt`` exists, so an interrupted
 script continues where it stopped. Each evaluation is one ``mvg eval --json`` call whose result is
 kept in ``experiments/results/<row>__<test>.json``; a cached result is reused unless the checkpoint
-is newer. The scripts print their tables and write them to docs/RESULTS.md sections.
+is newer. The scripts print their tables and write them to sections of docs/RESULTS.md or of its
+table pages under docs/results/ (:data:`RESULT_PAGES`).
 """
 
 from __future__ import annotations
@@ -205,12 +206,34 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> s
     return "\n".join(lines)
 
 
+#: Sections that live on a page of their own, ``docs/results/<page>`` (title -> page); every other
+#: section is one of docs/RESULTS.md, whose top is the summary that links to these pages.
+RESULT_PAGES: dict[str, str] = {
+    "Table 4 / 5b: unguided vs fmvg, synthetic training, HoloLens test": "table4.md",
+    "Table 1: MVSNet ablation of the guidance (synthetic training)": "table1.md",
+    "Table 2: guided depth completion vs guided MVS (synthetic training)": "table2.md",
+    "Table 3: CAS-MVSNet-fmvg, guided stages and hint downsampling": "table3.md",
+    "Table 6: hint density, noise and outliers at test time (synthetic test scenes)": "table6.md",
+}
+
+
+def results_page(title: str) -> Path:
+    """The markdown file that holds the section ``## title``: its page under docs/results/, or docs/RESULTS.md."""
+    page = RESULT_PAGES.get(title)
+    return REPO / "docs" / ("RESULTS.md" if page is None else f"results/{page}")
+
+
 def write_results_section(title: str, body: str) -> None:
-    """Replace (or append) the section ``## title`` of docs/RESULTS.md."""
+    """Replace (or append) the section ``## title`` of its page (:func:`results_page`)."""
     from mvg.fsutil import atomic_write_text
 
-    path = REPO / "docs" / "RESULTS.md"
-    text = path.read_text() if path.is_file() else "# Results\n"
+    path = results_page(title)
+    if path.is_file():
+        text = path.read_text()
+    elif title in RESULT_PAGES:
+        text = f"# Results: {title.split(':')[0]}\n\nThe full table behind the summary in [../RESULTS.md](../RESULTS.md).\n"
+    else:
+        text = "# Results\n"
     marker = f"## {title}\n"
     section = f"{marker}\n{body.strip()}\n\n"
     if marker in text:
