@@ -13,8 +13,10 @@ Rows (``runner.synth_row`` protocol: synthetic train split, Adam 1e-3, batch 1):
 - ``t2-guidenet-prior-l1-{g,fmvg}``: the same with ``depth_loss=log_l1`` (L1 on the log depth
   instead of smooth L1 on the depth);
 - ``t2-interp-{g,mvg,fmvg}``: no network: the hints linearly interpolated over their Delaunay
-  triangulation (nearest hint outside it), the floor any completion network must beat;
-- ``t2-prior-{g,mvg,fmvg}``: no network: ``hint_prior`` alone (what the prior rows start from);
+  triangulation (nearest hint outside it), the floor any completion network must beat
+  (:func:`mvg.baselines.interpolate_hints`, ``mvg eval --baseline interpolation``);
+- ``t2-prior-{g,mvg,fmvg}``: no network: ``hint_prior`` alone (what the prior rows start from;
+  :func:`mvg.baselines.prior_hints`, ``mvg eval --baseline prior``);
 - for comparison, Table 1's ``t1-mvsnet-fmvg`` and Table 4's ``t4-cas_mvsnet-fmvg`` (run those
   scripts first; their rows are read from the cache).
 
@@ -33,40 +35,14 @@ import json
 import sys
 from collections.abc import Sequence
 
-import numpy as np
 from runner import RESULTS, Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
 from runner import synth_data, synth_row, synth_test, train
 
+from mvg.baselines import interpolate_hints, prior_hints
 from mvg.config import DataConfig
 
 TESTS = ("synth-test", "hololens-test")
 COMPARED = ("t1-mvsnet-fmvg", "t4-cas_mvsnet-fmvg")
-
-
-def interpolate_hints(hints: np.ndarray) -> np.ndarray:
-    """``[H,W]`` dense depth from the ``[H,W]`` sparse ``hints`` (0 = none): linear over their
-    Delaunay triangulation, the nearest hint outside the convex hull; zeros without hints."""
-    from scipy.interpolate import griddata
-
-    v, u = np.nonzero(hints > 0)
-    if len(v) < 3:
-        return np.full_like(hints, hints[v, u].mean() if len(v) else 0.0)
-    points, values = np.stack([v, u], 1), hints[v, u]
-    grid_v, grid_u = np.mgrid[0 : hints.shape[0], 0 : hints.shape[1]]
-    dense = griddata(points, values, (grid_v, grid_u), method="linear")
-    nearest = griddata(points, values, (grid_v, grid_u), method="nearest")
-    return np.where(np.isfinite(dense), dense, nearest).astype(np.float32)
-
-
-def prior_hints(hints: np.ndarray) -> np.ndarray:
-    """``[H,W]`` dense depth from the ``[H,W]`` sparse ``hints`` (0 = none): the GuideNet prior
-    output's :func:`mvg.models.guidenet.hint_prior` (float32); zeros without hints."""
-    import torch
-
-    from mvg.models.guidenet import hint_prior
-
-    prior, _ = hint_prior(torch.from_numpy(np.ascontiguousarray(hints, dtype=np.float32))[None, None])
-    return prior[0, 0].numpy()
 
 
 #: The no-network rows: ``t2-<name>-<guidance>`` fills the hints with the function.

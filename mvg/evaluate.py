@@ -323,12 +323,41 @@ def data_config_for_checkpoint(checkpoint: Mapping[str, Any], root: str | Path, 
     return dataclasses.replace(base, **fields)
 
 
+def data_config_for_baseline(baseline: str, root: str | Path, **overrides: Any) -> Any:
+    """The :class:`mvg.config.DataConfig` to evaluate the no-network ``baseline``
+    (:mod:`mvg.baselines`) on ``root``.
+
+    There is no checkpoint to inherit the hints from, so ``guidance`` (a hint mode other than
+    ``"none"``: a baseline fills the hints) and ``density`` (unless ``hint_source="sfm"``, whose
+    points are all used) must be given; everything else as
+    :func:`data_config_for_checkpoint` without a saved config (``DataConfig`` defaults,
+    ``overrides`` with value None ignored).
+    """
+    from mvg.config import GUIDANCE_MODES
+
+    guidance, density = overrides.get("guidance"), overrides.get("density")
+    modes = [mode for mode in GUIDANCE_MODES if mode != "none"]
+    if guidance is None or guidance == "none":
+        why = "there is no checkpoint to inherit it from" if guidance is None else "without hints it has nothing to fill"
+        raise ValueError(
+            f"guidance: the {baseline} baseline fills hints, so it needs a hint mode (--guidance one of {modes}), "
+            f"got {'nothing' if guidance is None else repr(guidance)} ({why})"
+        )
+    if density is None and overrides.get("hint_source") != "sfm":
+        raise ValueError(
+            f"density: the {baseline} baseline needs the hint density (--density, a fraction in [0, 1]); "
+            "there is no checkpoint to inherit it from"
+        )
+    return data_config_for_checkpoint({}, root, **overrides)
+
+
 __all__ = [
     "ABS_THRESHOLDS",
     "METRIC_NAMES",
     "NONHINT_SUFFIX",
     "REL_THRESHOLDS",
     "DepthMetrics",
+    "data_config_for_baseline",
     "data_config_for_checkpoint",
     "depth_metrics",
     "evaluate",

@@ -1,15 +1,18 @@
-"""``mvg eval``: depth metrics of a checkpoint on a dataset.
+"""``mvg eval``: depth metrics of a checkpoint, or of a no-network baseline, on a dataset.
 
 ::
 
     mvg eval --ckpt run/last.pt --data DIR [--layout mvsnet|rgbd --poses cam_from_world|world_from_cam
              --depth-scale 1000 --guidance fmvg --density 0.03 --seed 0 --views 3 --split test
-             --json metrics.json --save preds/]
+             --limit N --json metrics.json --save preds/]
+    mvg eval --baseline interpolation|prior --guidance fmvg --density 0.03 --data DIR [same options]
 
-Hint mode, density, views and seed default to the values the checkpoint was trained with. The
-metrics (see :mod:`mvg.evaluate`) are printed as a table over all valid-GT pixels and over the
-non-hint ones; ``--json`` writes them with the names ``err_abs_1`` ... ``mae``, the same with
-``_nonhint``, and ``images``.
+Hint mode, density, views and seed default to the values the checkpoint was trained with. A
+baseline (:mod:`mvg.baselines`: the hints filled without a network) has no checkpoint to inherit
+them from: ``--guidance`` (not ``none``) and ``--density`` are required, views and seed default
+to 3 and 0. The metrics (see :mod:`mvg.evaluate`) are printed as a table over all valid-GT pixels
+and over the non-hint ones; ``--json`` writes them with the names ``err_abs_1`` ... ``mae``, the
+same with ``_nonhint``, and ``images`` (the same keys for a checkpoint and a baseline).
 """
 
 from __future__ import annotations
@@ -38,7 +41,8 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The arguments of ``mvg eval``."""
-    parser.add_argument("--ckpt", type=Path, required=True, help="checkpoint written by mvg train")
+    parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint written by mvg train")
+    add_baseline_argument(parser, "instead of --ckpt")
     parser.add_argument("--data", type=Path, required=True, help="scene folder or dataset root")
     parser.add_argument("--layout", default="mvsnet", help="mvsnet (default) or rgbd")
     parser.add_argument("--poses", default=None, help="rgbd layout: cam_from_world or world_from_cam")
@@ -51,23 +55,76 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_data_arguments(parser)
 
 
-def data_config(args: argparse.Namespace, checkpoint: dict, root: Path, **extra):
-    """The DataConfig of the command line for ``checkpoint`` (see ``data_config_for_checkpoint``)."""
+def add_baseline_argument(parser: argparse.ArgumentParser, when: str) -> None:
+    """``--baseline NAME`` (``eval`` and ``reconstruct``): a no-network baseline of :mod:`mvg.baselines`
+    (not imported here: it imports torch, and building the parser must not)."""
+    parser.add_argument(
+        "--baseline", default=None, metavar="NAME",
+        help=f"{when}: the hints filled without a network, 'interpolation' (linear over their Delaunay "
+        "triangulation, nearest outside its hull) or 'prior' (GuideNet's output=prior hint prior); "
+        "needs --guidance and --density",
+    )  # fmt: skip
+
+
+def _data_overrides(args: argparse.Namespace, **extra) -> dict:
+    """The DataConfig fields the command line sets (None = not given)."""
     from mvg.config import parse_assignment
-    from mvg.evaluate import data_config_for_checkpoint
 
     options = dict(parse_assignment(text) for text in args.data_option)
-    return data_config_for_checkpoint(
-        checkpoint,
-        root,
-        guidance=args.guidance,
-        density=args.density,
-        seed=args.seed,
-        num_views=args.views,
-        hint_source=args.hints,
-        options=options or None,
+    return {
+        "guidance": args.guidance,
+        "density": args.density,
+        "seed": args.seed,
+        "num_views": args.views,
+        "hint_source": args.hints,
+        "options": options or None,
         **extra,
-    )
+    }
+
+
+def data_config(args: argparse.Namespace, checkpoint: dict, root: Path, **extra):
+    """The DataConfig of the command line for ``checkpoint`` (see ``data_config_for_checkpoint``)."""
+    from mvg.evaluate import data_config_for_checkpoint
+
+    return data_config_for_checkpoint(checkpoint, root, **_data_overrides(args, **extra))
+
+
+def baseline_data_config(args: argparse.Namespace, baseline: str, root: Path, **extra):
+    """The DataConfig of the command line for a baseline (see ``data_config_for_baseline``)."""
+    from mvg.evaluate import data_config_for_baseline
+
+    return data_config_for_baseline(baseline, root, **_data_overrides(args, **extra))
+
+
+def load_predictor(args: argparse.Namespace, device, *, default_ckpt: Path | None = None):
+    """``(model, checkpoint)`` of ``--ckpt``, or ``(baseline, None)`` of ``--baseline`` (one of the
+    two; ``default_ckpt`` when neither is given, an error when it is None)."""
+    from mvg.baselines import BASELINES, build_baseline
+    from mvg.checkpoint import load_model
+
+    if args.baseline is not None:
+        if args.ckpt is not None:
+            raise ValueError(f"--ckpt/--baseline: give a checkpoint or a baseline, not both (got {args.ckpt} and {args.baseline!r})")
+        if args.baseline not in BASELINES:
+            raise ValueError(f"--baseline: expected one of {sorted(BASELINES)}, got {args.baseline!r}")
+        return build_baseline(args.baseline).to(device), None
+    path = args.ckpt if args.ckpt is not None else default_ckpt
+    if path is None:
+        raise ValueError("--ckpt: expected a checkpoint written by mvg train (or --baseline NAME for a no-network baseline)")
+    return load_model(path, device)
+
+
+def is_baseline(model) -> bool:
+    """Whether ``model`` is a no-network baseline of :mod:`mvg.baselines`."""
+    from mvg.baselines import HintBaseline
+
+    return isinstance(model, HintBaseline)
+
+
+def describe(model, data) -> str:
+    """The title of a results table: the network (or baseline) and its hints."""
+    kind = "baseline, no network" if is_baseline(model) else ("guided" if model.guided else "unguided")
+    return f"{model.name} ({kind}), hints {data.guidance} at density {data.density:g}"
 
 
 def make_loader(dataset, *, batch_size: int = 1, workers: int = 0):
@@ -82,15 +139,18 @@ def make_loader(dataset, *, batch_size: int = 1, workers: int = 0):
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate; print the table; optionally write JSON and predictions."""
-    from mvg.checkpoint import load_model
     from mvg.evaluate import evaluate, format_table
     from mvg.fsutil import atomic_write_text
     from mvg.train import build_dataset, resolve_device
 
     device = resolve_device(args.device)
-    model, checkpoint = load_model(args.ckpt, device)
+    model, checkpoint = load_predictor(args, device)
     extra = {"layout": args.layout, "poses": args.poses, "depth_scale": args.depth_scale, "split": args.split}
-    data = data_config(args, checkpoint, args.data, **extra)
+    if checkpoint is None:
+        data = baseline_data_config(args, model.name, args.data, **extra)
+        log.info("%s baseline: %s hints at density %g, %d views, seed %d", model.name, data.guidance, data.density, data.num_views, data.seed)
+    else:
+        data = data_config(args, checkpoint, args.data, **extra)
     if data.guided and not model.guided:
         log.warning("the checkpoint is an unguided %s: the %s hints are not used", model.name, data.guidance)
     dataset = build_dataset(data, split="test")  # test.txt of a dataset root, unless --split
@@ -104,8 +164,7 @@ def run(args: argparse.Namespace) -> int:
         dataset = Subset(dataset, range(min(args.limit, len(dataset))))
     loader = make_loader(dataset, batch_size=args.batch_size, workers=args.workers)
     metrics = evaluate(model, loader, device=device, amp=device.type == "cuda", save_dir=args.save)
-    title = f"{model.name} ({'guided' if model.guided else 'unguided'}), hints {data.guidance} at density {data.density:g}"
-    print(format_table(metrics, title=title))
+    print(format_table(metrics, title=describe(model, data)))
     if args.json is not None:
         clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in metrics.items()}
         atomic_write_text(args.json, json.dumps(clean, indent=2) + "\n")

@@ -4,10 +4,13 @@
 
     mvg reconstruct --scene SCENE [--ckpt CKPT --guidance fmvg --density 0.03 --out DIR
                     --min-views 3 --min-confidence 0.8 --max-reproj-error 1 --max-rel-depth-error 0.01]
+    mvg reconstruct --scene SCENE --baseline interpolation|prior --guidance fmvg --density 0.03 [...]
 
 Without ``--ckpt`` the guided demo network shipped with mvg (``mvg/checkpoints/demo-fmvg.pt``)
-is used. Writes ``OUT/fused.ply``, ``OUT/depth_est/*.pfm``, ``OUT/confidence/*.pfm`` and
-``OUT/pictures/*.png`` (depth in the turbo colormap). The fusion thresholds default to
+is used; ``--baseline NAME`` uses a no-network baseline of :mod:`mvg.baselines` instead (the
+hints filled; ``--guidance`` and ``--density`` required, confidence 1, so ``--min-confidence``
+keeps every pixel and the fusion filters by geometric consistency alone). Writes
+``OUT/fused.ply``, ``OUT/depth_est/*.pfm``, ``OUT/confidence/*.pfm`` and ``OUT/pictures/*.png`` (depth in the turbo colormap). The fusion thresholds default to
 PatchmatchNet's (used by the paper).
 """
 
@@ -24,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from mvg.commands.eval import add_data_arguments, data_config, make_loader
+from mvg.commands.eval import add_baseline_argument, add_data_arguments, baseline_data_config, data_config
+from mvg.commands.eval import load_predictor, make_loader
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +86,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The arguments of ``mvg reconstruct``."""
     parser.add_argument("--scene", type=Path, required=True, help="scene folder (MVSNet layout)")
     parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: the packaged guided demo network)")
+    add_baseline_argument(parser, "instead of a checkpoint")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: SCENE/mvg)")
     parser.add_argument(
         "--json", type=Path, default=None, metavar="FILE",
@@ -215,17 +220,19 @@ def finite_json(value: Any) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     """Predict, fuse, write the PLY; print the number of points."""
-    from mvg.checkpoint import load_model
     from mvg.fusion import fuse_depth_maps, write_ply
     from mvg.train import build_dataset, resolve_device
 
     fusion = fusion_config(args)
     pairs = check_scene(args.scene)
-    ckpt_path = args.ckpt if args.ckpt is not None else packaged_checkpoint(DEMO_CHECKPOINTS["fmvg"])
     device = resolve_device(args.device)
-    model, checkpoint = load_model(ckpt_path, device)
+    default = None if args.ckpt is not None or args.baseline is not None else packaged_checkpoint(DEMO_CHECKPOINTS["fmvg"])
+    model, checkpoint = load_predictor(args, device, default_ckpt=default)
     choose_hint_source(args, args.scene)
-    data = data_config(args, checkpoint, args.scene)
+    if checkpoint is None:
+        data = baseline_data_config(args, model.name, args.scene)
+    else:
+        data = data_config(args, checkpoint, args.scene)
     dataset = build_dataset(data)
     out = args.out if args.out is not None else args.scene / "mvg"
     prediction = predict_scene(model, dataset, device=device, workers=args.workers)

@@ -1,0 +1,258 @@
+"""No-network baselines (mvg.baselines): known answers on a plane, the network call interface,
+``mvg eval --baseline`` / ``mvg reconstruct --baseline`` end to end, the non-hint metric by hand,
+and the command-line errors."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mvg.baselines import BASELINES, build_baseline, interpolate_hints, prior_hints
+from mvg.cli import main
+from test_train import TINY_OPTIONS, VIEWS, make_tiny_scene
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+HEIGHT, WIDTH = 24, 32
+
+
+def _plane(height: int = HEIGHT, width: int = WIDTH) -> np.ndarray:
+    """``[H,W]`` depth of a plane, 2 .. 2.9 over the image (float64)."""
+    v, u = np.mgrid[0:height, 0:width]
+    return 2.0 + 0.02 * u + 0.01 * v
+
+
+def _plane_hints() -> tuple[np.ndarray, np.ndarray]:
+    """The plane's hints at the four corners of rows 4..19 x columns 5..26 (so their hull is that
+    rectangle) plus 25 random pixels inside it; ``(hints [H,W] float32, hull mask [H,W] bool)``."""
+    depth = _plane()
+    rng = np.random.default_rng(7)
+    rows = np.concatenate([[4, 4, 19, 19], rng.integers(5, 19, 25)])
+    cols = np.concatenate([[5, 26, 5, 26], rng.integers(6, 26, 25)])
+    hints = np.zeros((HEIGHT, WIDTH), np.float32)
+    hints[rows, cols] = depth[rows, cols]
+    hull = np.zeros((HEIGHT, WIDTH), bool)
+    hull[4:20, 5:27] = True
+    return hints, hull
+
+
+def test_interpolation_reproduces_a_plane_inside_the_hull_and_the_nearest_hint_outside() -> None:
+    hints, hull = _plane_hints()
+    dense = interpolate_hints(hints)
+    assert dense.shape == hints.shape and dense.dtype == np.float32
+    np.testing.assert_allclose(dense[hull], _plane()[hull], atol=1e-5)  # float32 hints, exact plane
+    # outside the hull: the value of a hint at the smallest distance (ties: any of them)
+    hv, hu = np.nonzero(hints)
+    ov, ou = np.nonzero(~hull)
+    dist2 = (ov[:, None] - hv) ** 2 + (ou[:, None] - hu) ** 2  # [outside pixels, hints]
+    is_nearest = dist2 == dist2.min(axis=1, keepdims=True)
+    assert np.all(np.any(is_nearest & (dense[ov, ou][:, None] == hints[hv, hu]), axis=1))
+    assert np.array_equal(dense[hints > 0], hints[hints > 0])
+
+
+def test_interpolation_degenerate_hints() -> None:
+    empty = np.zeros((6, 7), np.float32)
+    assert np.array_equal(interpolate_hints(empty), empty)
+    two = empty.copy()
+    two[1, 1], two[4, 5] = 2.0, 4.0
+    assert np.array_equal(interpolate_hints(two), np.full_like(empty, 3.0))  # their mean
+    line = empty.copy()
+    line[3, 0], line[3, 3], line[3, 6] = 1.0, 2.0, 5.0  # collinear: no triangle, nearest everywhere
+    expected = np.repeat(np.array([[1, 1, 2, 2, 2, 5, 5]], np.float32), 6, axis=0)
+    assert np.array_equal(interpolate_hints(line), expected)
+    with pytest.raises(ValueError, match=r"hints: expected an \[H, W\] map"):
+        interpolate_hints(np.zeros((1, 6, 7), np.float32))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_baselines_have_the_call_interface_of_a_network(dtype) -> None:
+    """``baseline(batch)`` on a collated batch: a sample with the plane's hints and one without."""
+    from mvg.models.guidenet import hint_prior
+
+    hints, hull = _plane_hints()
+    batch = {"hints": torch.from_numpy(np.stack([hints, np.zeros_like(hints)]))[:, None].to(dtype)}
+    for name in BASELINES:
+        baseline = build_baseline(name).eval()
+        assert baseline.name == name and baseline.guided and not list(baseline.parameters())
+        out = baseline(batch)
+        assert out["depth"].shape == out["confidence"].shape == (2, HEIGHT, WIDTH), name
+        assert out["depth"].dtype == out["confidence"].dtype == dtype, name
+        assert out["stage_depths"]["1"] is out["depth"]
+        assert torch.equal(out["confidence"], torch.tensor([1.0, 0.0], dtype=dtype)[:, None, None].expand(2, HEIGHT, WIDTH))
+        assert not out["depth"][1].any(), name  # no hints: no depth
+        expected = interpolate_hints(hints) if name == "interpolation" else prior_hints(hints)
+        np.testing.assert_allclose(out["depth"][0].numpy(), expected, rtol=1e-6, err_msg=name)
+    prior = build_baseline("prior")(batch)["depth"]
+    assert torch.equal(prior.float(), hint_prior(batch["hints"].float())[0][:, 0])  # the GuideNet prior, reused
+    # the prior of a plane: close on average (a window without three hints falls back to push-pull)
+    assert float((prior[0] - torch.from_numpy(_plane()).to(dtype))[torch.from_numpy(hull)].abs().mean()) < 0.01
+
+
+def test_baseline_errors() -> None:
+    with pytest.raises(ValueError, match=r"baseline: expected one of \['interpolation', 'prior'\], got 'cubic'"):
+        build_baseline("cubic")
+    baseline = build_baseline("interpolation")
+    with pytest.raises(ValueError, match=r"needs batch\['hints'\]"):
+        baseline({"images": torch.zeros(1, 2, 3, 4, 4)})
+    with pytest.raises(ValueError, match=r"batch\['hints'\]: expected a floating-point \[B, 1, H, W\]"):
+        baseline({"hints": torch.zeros(1, 4, 4)})
+
+
+def test_nonhint_relative_error_by_hand() -> None:
+    """``err_rel_0.02_nonhint``: the fraction of valid-GT pixels without a hint whose relative error
+    exceeds 2 %, per image, averaged over images."""
+    from mvg.evaluate import DepthMetrics, depth_metrics
+
+    gt = np.array([[1.0, 2.0, 4.0], [1.0, 0.0, 2.0]], np.float32)  # (1, 1) invalid
+    pred = np.array([[1.03, 2.01, 4.5], [1.0, 9.0, 1.9]], np.float32)  # rel errors .03 .005 .125 / 0 - .05
+    hints = np.array([[1.0, 0.0, 4.0], [0.0, 3.0, 0.0]], np.float32)  # hints at (0,0), (0,2), (1,1)
+    metrics = depth_metrics(pred, gt, hints)
+    # all valid: 5 pixels, 3 above 2 % (.03, .125, .05); non-hint valid: (0,1) .005, (1,0) 0, (1,2) .05
+    assert metrics["err_rel_0.02"] == pytest.approx(3 / 5)
+    assert metrics["err_rel_0.02_nonhint"] == pytest.approx(1 / 3)
+    assert metrics["mae_nonhint"] == pytest.approx((0.01 + 0.0 + 0.1) / 3, rel=1e-5)
+    acc = DepthMetrics()
+    acc.update(pred, gt, hints)
+    acc.update(gt, gt, hints)  # a perfect second image
+    assert acc.compute()["err_rel_0.02_nonhint"] == pytest.approx((1 / 3 + 0) / 2)
+
+
+# --- the command line ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    """A tiny synthetic scene (``mvg synth`` size of tests/test_cli.py) and an untrained tiny guided
+    MVSNet checkpoint (for the keys of a checkpoint's metrics)."""
+    from mvg.checkpoint import save_checkpoint
+    from mvg.models import build_model
+
+    root = tmp_path_factory.mktemp("baselines")
+    scene = make_tiny_scene(root / "scene")
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(root / "tiny.pt", build_model("mvsnet", guided=True, **TINY_OPTIONS))
+    return {"root": root, "scene": scene, "ckpt": ckpt}
+
+
+HINTS = ["--guidance", "fmvg", "--density", "0.05", "--views", str(VIEWS), "--seed", "3", "--device", "cpu"]
+
+
+def test_eval_baseline_metrics_and_keys_match_a_checkpoint_run(workspace, tmp_path, capsys) -> None:
+    from mvg.data.io import read_pfm
+    from mvg.evaluate import data_config_for_baseline
+    from mvg.train import build_dataset
+
+    scene = workspace["scene"]
+    runs = {}
+    for name, source in {"ckpt": ["--ckpt", str(workspace["ckpt"])], "interpolation": ["--baseline", "interpolation"]}.items():
+        out = tmp_path / f"{name}.json"
+        assert main(["eval", *source, "--data", str(scene), *HINTS, "--json", str(out), "--save", str(tmp_path / name)]) == 0
+        runs[name] = (json.loads(out.read_text()), capsys.readouterr().out)
+    (ckpt_metrics, ckpt_table), (metrics, table) = runs["ckpt"], runs["interpolation"]
+    assert set(metrics) == set(ckpt_metrics) and "err_rel_0.02_nonhint" in metrics
+    assert table.splitlines()[0] == "interpolation (baseline, no network), hints fmvg at density 0.05"
+    assert [line.split()[0] for line in table.splitlines()[1:]] == [line.split()[0] for line in ckpt_table.splitlines()[1:]]
+    assert metrics["images"] == VIEWS
+    # the same hints as the dataset gives, interpolated; the metrics by hand from the saved maps
+    data = data_config_for_baseline("interpolation", scene, guidance="fmvg", density=0.05, num_views=VIEWS, seed=3)
+    dataset = build_dataset(data)
+    rel, rel_nonhint = [], []
+    for index in range(len(dataset)):
+        sample = dataset[index]
+        hints = sample["hints"][0].numpy()
+        view_id = int(sample["view_ids"][0])
+        pred = read_pfm(tmp_path / "interpolation" / scene.name / "depth_est" / f"{view_id:08d}.pfm")
+        np.testing.assert_array_equal(pred, interpolate_hints(hints))
+        gt = read_pfm(scene / "depths" / f"{view_id:08d}.pfm")
+        valid, nonhint = gt > 0, (gt > 0) & ~(hints > 0)
+        assert valid.sum() > nonhint.sum() > 0
+        rel.append(np.mean(np.abs(pred - gt)[valid] / gt[valid] > 0.02))
+        rel_nonhint.append(np.mean(np.abs(pred - gt)[nonhint] / gt[nonhint] > 0.02))
+    assert metrics["err_rel_0.02"] == pytest.approx(np.mean(rel), rel=1e-6)
+    assert metrics["err_rel_0.02_nonhint"] == pytest.approx(np.mean(rel_nonhint), rel=1e-6)
+    assert 0 < metrics["err_rel_0.02"] < metrics["err_rel_0.02_nonhint"] < 1  # hints themselves are exact
+
+
+def test_reconstruct_with_a_baseline(workspace, tmp_path) -> None:
+    from mvg.data.io import read_pfm
+    from mvg.fusion import read_ply
+
+    scene, out = workspace["scene"], tmp_path / "rec"
+    args = ["reconstruct", "--scene", str(scene), "--baseline", "prior", *HINTS, "--out", str(out)]
+    assert main([*args, "--min-views", "1", "--json", str(tmp_path / "rec.json")]) == 0
+    saved = tmp_path / "eval"
+    assert main(["eval", "--baseline", "prior", "--data", str(scene), *HINTS, "--save", str(saved)]) == 0
+    for view_id in range(VIEWS):  # the depth maps of eval, confidence 1
+        depth = read_pfm(out / "depth_est" / f"{view_id:08d}.pfm")
+        np.testing.assert_array_equal(depth, read_pfm(saved / scene.name / "depth_est" / f"{view_id:08d}.pfm"))
+        assert np.all(read_pfm(out / "confidence" / f"{view_id:08d}.pfm") == 1.0)
+    points, _ = read_ply(out / "fused.ply")
+    result = json.loads((tmp_path / "rec.json").read_text())
+    assert result["points"] == len(points) > 0 and result["views"] == VIEWS
+    assert 0 < result["depth"]["err_rel_0.02_nonhint"] < 1
+
+
+@pytest.mark.parametrize(
+    ("case", "message"),
+    [
+        ("both", r"--ckpt/--baseline: give a checkpoint or a baseline, not both"),
+        ("neither", r"--ckpt: expected a checkpoint .* \(or --baseline NAME"),
+        ("unknown", r"--baseline: expected one of \['interpolation', 'prior'\], got 'cubic'"),
+        ("guidance_none", r"guidance: the interpolation baseline fills hints, so it needs a hint mode .* got 'none'"),
+        ("guidance_missing", r"guidance: .* got nothing \(there is no checkpoint to inherit it from\)"),
+        ("density_missing", r"density: the prior baseline needs the hint density \(--density"),
+        ("reconstruct_both", r"--ckpt/--baseline: give a checkpoint or a baseline, not both"),
+        ("reconstruct_guidance", r"guidance: the prior baseline fills hints"),
+    ],
+)
+def test_bad_baseline_arguments_are_one_clear_line(case, message, workspace, capsys) -> None:
+    scene, ckpt = str(workspace["scene"]), str(workspace["ckpt"])
+    data = ["--data", scene, "--device", "cpu"]
+    argv = {
+        "both": ["eval", "--ckpt", ckpt, "--baseline", "interpolation", *data, "--guidance", "fmvg", "--density", "0.05"],
+        "neither": ["eval", *data],
+        "unknown": ["eval", "--baseline", "cubic", *data, "--guidance", "fmvg", "--density", "0.05"],
+        "guidance_none": ["eval", "--baseline", "interpolation", *data, "--guidance", "none", "--density", "0.05"],
+        "guidance_missing": ["eval", "--baseline", "interpolation", *data, "--density", "0.05"],
+        "density_missing": ["eval", "--baseline", "prior", *data, "--guidance", "g"],
+        "reconstruct_both": ["reconstruct", "--scene", scene, "--ckpt", ckpt, "--baseline", "prior", "--guidance", "g"],
+        "reconstruct_guidance": ["reconstruct", "--scene", scene, "--baseline", "prior", "--density", "0.05"],
+    }[case]
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if line and not re.match(r"^[DIWE] mvg[\w.]*: ", line)]
+    assert len(lines) == 1 and lines[0].startswith(f"mvg {argv[0]}: error: "), lines
+    assert re.search(message, lines[0]), lines[0]
+
+
+def test_the_help_names_every_baseline() -> None:
+    from mvg.cli import build_parser
+
+    parser = build_parser()
+    for command in ("eval", "reconstruct"):
+        sub = parser._subparsers._group_actions[0].choices[command]  # noqa: SLF001
+        text = sub.format_help()
+        assert all(f"'{name}'" in " ".join(text.split()) for name in BASELINES), command
+
+
+def test_experiments_table2_uses_the_package_fills() -> None:
+    import sys
+
+    experiments = str(Path(__file__).resolve().parents[1] / "experiments")
+    loaded = {name for name in ("runner", "table2") if name in sys.modules}
+    sys.path.insert(0, experiments)
+    try:
+        import table2
+
+        assert table2.FILLS == {"interp": interpolate_hints, "prior": prior_hints}
+    finally:
+        sys.path.remove(experiments)
+        for name in {"runner", "table2"} - loaded:  # as test_table2 expects to find them
+            sys.modules.pop(name, None)
