@@ -12,9 +12,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from mvg.checkpoint import load_model, restore_model
 from mvg.cli import main as cli_main
-from mvg.checkpoint import load_model
 from mvg.errors import CheckpointError
+from mvg.models import build_model
 from mvg.models.common import upsample_map
 from mvg.models.costvolume import regress_depth
 from mvg.weights import FORMATS, build_imported, format_module, import_weights
@@ -127,6 +128,13 @@ def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
     model, checkpoint = load_model(out)
     assert checkpoint["extra"]["imported_from"]["source"]["commit"] == fmt.SOURCE["commit"]
     check_outputs(model, fixture)
+    # What `mvg train --init` does with it for MVSNet's no-hint-safe guided options: without hints
+    # the hint branch adds zero and the guided regulariser (a copy of the imported one) is skipped.
+    for options in ({"hint_branch": 8}, {"guided_regularizer": True, "guided_features": True}):
+        guided = build_model("mvsnet", guided=True, **{**checkpoint["model"]["config"], **options})
+        fresh = restore_model(guided, checkpoint, path=out, allow_missing=True)
+        assert all(k.startswith("hint_branch.") for k in fresh), fresh
+        check_outputs(guided, fixture)
 
 
 def _error(state: dict, format: str = "mvsnet_pytorch") -> str:
