@@ -29,9 +29,15 @@ rest stratified within ``guided_init_band`` (a fraction of the inverse-depth ran
 depth; the others stay stratified over the whole range. Pixels without a hint get exactly the
 unguided samples. It acts only in a guided model whose guidance includes stage 1.
 
-**Randomness.** In eval mode the initial samples are deterministic (the centre of each stratum).
-In training mode the in-stratum offsets come from a ``torch.Generator`` owned by the model and seeded
-with ``Config.seed`` (:meth:`PatchmatchNet.reseed` restarts it); the global RNG is never used.
+**Randomness.** In eval mode the initial samples are deterministic (the centre of each stratum)
+unless ``eval_init="random"``. In training mode (and then) the in-stratum offsets come from a
+``torch.Generator`` owned by the model and seeded with ``Config.seed`` (:meth:`PatchmatchNet.reseed`
+restarts it, or continues a given generator state); the global RNG is never used.
+
+**The authors' code** (github.com/FangjinhuaWang/PatchmatchNet) is reproduced with
+``propagate_initial=True, neighbor_align_corners=False, eval_init="random",
+confidence_upsample="nearest"`` (what ``mvg import-weights --format patchmatchnet`` sets); the
+defaults differ there on purpose and cost no more (``propagate_initial`` adds hypotheses).
 
 Config lists are ordered coarse to fine (stage 1 = 1/8). The authors' lists are ordered fine to
 coarse: their ``interval_scale [0.005, 0.0125, 0.025]`` is our ``(0.025, 0.0125, 0.005)``, and so on.
@@ -61,6 +67,8 @@ STAGE_CHANNELS: tuple[int, int, int] = (64, 32, 16)
 
 _PROPAGATE_NEIGHBORS = (0, 4, 8, 16)
 _EVALUATE_NEIGHBORS = (9, 17)
+_EVAL_INITS = ("centre", "random")
+_CONFIDENCE_UPSAMPLES = ("bilinear", "nearest")
 
 # A similarity volume gets the view-weighted mean of per-view similarities; this keeps the
 # denominator positive where every view weight vanishes.
@@ -246,10 +254,18 @@ def adaptive_grid(offsets: Sequence[tuple[int, int]], learned: torch.Tensor) -> 
     return grid.reshape(batch, -1, width, 2)
 
 
-def _sample_neighbors(values: torch.Tensor, grid: torch.Tensor, neighbors: int) -> torch.Tensor:
-    """``[B, C, h, w]`` sampled at ``grid [B, K*h, w, 2]`` -> ``[B, C, K, h, w]`` (border padding)."""
+def _sample_neighbors(
+    values: torch.Tensor, grid: torch.Tensor, neighbors: int, *, align_corners: bool = True
+) -> torch.Tensor:
+    """``[B, C, h, w]`` sampled at ``grid [B, K*h, w, 2]`` -> ``[B, C, K, h, w]`` (border padding).
+
+    ``align_corners=False`` reads the grid (built for ``True``, see :func:`adaptive_grid`) as the
+    authors' code does: neighbour ``u`` lands at ``u * w / (w - 1) - 0.5``.
+    """
     batch, channels, height, width = values.shape
-    sampled = F.grid_sample(values, grid.to(values.dtype), mode="bilinear", padding_mode="border", align_corners=True)
+    sampled = F.grid_sample(
+        values, grid.to(values.dtype), mode="bilinear", padding_mode="border", align_corners=align_corners
+    )
     return sampled.view(batch, channels, neighbors, height, width)
 
 
@@ -260,6 +276,8 @@ def depth_weight(
     grid: torch.Tensor,
     neighbors: int,
     interval_scale: float,
+    *,
+    align_corners: bool = True,
 ) -> torch.Tensor:
     """Weight of each evaluation neighbour from its inverse-depth difference to the centre.
 
@@ -269,6 +287,7 @@ def depth_weight(
     Args:
         samples: ``[B, D, h, w]`` hypotheses.
         grid: ``[B, K*h, w, 2]`` evaluation grid.
+        align_corners: how ``grid`` is sampled (see :func:`_sample_neighbors`).
 
     Returns:
         ``[B, D, K, h, w]``, detached.
@@ -276,9 +295,24 @@ def depth_weight(
     with torch.no_grad():
         inv_far, inv_near = (1.0 / depth_max).view(-1, 1, 1, 1), (1.0 / depth_min).view(-1, 1, 1, 1)
         normalised = (1.0 / samples - inv_far) / (inv_near - inv_far)
-        around = _sample_neighbors(normalised, grid, neighbors)
+        around = _sample_neighbors(normalised, grid, neighbors, align_corners=align_corners)
         distance = ((around - normalised.unsqueeze(2)).abs() / interval_scale).clamp(0.0, 4.0)
         return torch.sigmoid(2.0 * (2.0 - distance))
+
+
+def stage_propagates(
+    iteration: int, *, iterations: int, propagate_neighbors: int, coarsest: bool, finest: bool, propagate_initial: bool
+) -> bool:
+    """Whether 0-based ``iteration`` of a stage adds propagated hypotheses.
+
+    Never with 0 neighbours, nor at the last iteration of the finest stage; at the first iteration
+    of the coarsest stage only with ``propagate_initial``.
+    """
+    if propagate_neighbors == 0:
+        return False
+    if coarsest and iteration == 0 and not propagate_initial:
+        return False  # the initial samples cover the whole range already
+    return not (finest and iteration == iterations - 1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -352,6 +386,9 @@ class PatchmatchStage(nn.Module):
         propagate_neighbors, evaluate_neighbors: neighbour counts.
         coarsest: this stage initialises the hypotheses and estimates the view weights.
         finest: its last iteration regresses in inverse depth and does not propagate.
+        propagate_initial: the coarsest stage's first iteration also propagates (onto the
+            initial samples), as the authors' code does.
+        align_corners: how the neighbour grids are sampled (see :func:`_sample_neighbors`).
     """
 
     def __init__(
@@ -367,6 +404,8 @@ class PatchmatchStage(nn.Module):
         evaluate_neighbors: int,
         coarsest: bool,
         finest: bool,
+        propagate_initial: bool = False,
+        align_corners: bool = True,
     ) -> None:
         super().__init__()
         self.groups = groups
@@ -375,6 +414,8 @@ class PatchmatchStage(nn.Module):
         self.interval_scale = interval_scale
         self.coarsest = coarsest
         self.finest = finest
+        self.propagate_initial = propagate_initial
+        self.align_corners = align_corners
         self.evaluate_neighbors = evaluate_neighbors
         self.propagate_neighbors = propagate_neighbors
         self.eval_offsets = evaluation_offsets(evaluate_neighbors, propagation_range - 1)
@@ -398,11 +439,14 @@ class PatchmatchStage(nn.Module):
 
     def propagates(self, iteration: int) -> bool:
         """Whether 0-based ``iteration`` adds propagated hypotheses."""
-        if self.propagate_neighbors == 0:
-            return False
-        if self.coarsest and iteration == 0:
-            return False  # the initial samples cover the whole range already
-        return not (self.finest and iteration == self.iterations - 1)
+        return stage_propagates(
+            iteration,
+            iterations=self.iterations,
+            propagate_neighbors=self.propagate_neighbors,
+            coarsest=self.coarsest,
+            finest=self.finest,
+            propagate_initial=self.propagate_initial,
+        )
 
     def forward(
         self,
@@ -445,6 +489,9 @@ class PatchmatchStage(nn.Module):
                 if init is None:
                     raise ValueError("init: the coarsest stage needs an initial-sample function")
                 samples = init((height, width))
+                if self.propagates(it):
+                    assert prop_grid is not None
+                    samples = self._propagate(samples, prop_grid)
             else:
                 if depth is None:
                     raise ValueError("depth: a stage after the coarsest needs the previous depth")
@@ -452,7 +499,15 @@ class PatchmatchStage(nn.Module):
                 if self.propagates(it):
                     assert prop_grid is not None
                     samples = self._propagate(samples, prop_grid)
-            weight = depth_weight(samples, depth_min, depth_max, eval_grid, self.evaluate_neighbors, self.interval_scale)
+            weight = depth_weight(
+                samples,
+                depth_min,
+                depth_max,
+                eval_grid,
+                self.evaluate_neighbors,
+                self.interval_scale,
+                align_corners=self.align_corners,
+            )
             weight = weight * feature_weight.unsqueeze(1)
             weight = weight / weight.sum(dim=2, keepdim=True)
             score, view_weights = self._evaluate(
@@ -470,13 +525,14 @@ class PatchmatchStage(nn.Module):
 
     def _feature_similarity(self, ref_feature: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
         """Logits of the feature weight of each evaluation neighbour: ``[B, K, h, w]``."""
-        around = _sample_neighbors(ref_feature, grid, self.evaluate_neighbors)  # [B, C, K, h, w]
+        # [B, C, K, h, w]
+        around = _sample_neighbors(ref_feature, grid, self.evaluate_neighbors, align_corners=self.align_corners)
         return self.feature_weight_net(group_correlation(ref_feature, around, self.groups))
 
     def _propagate(self, samples: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
         """Add the neighbours' current depths (the middle sample) and sort: ``[B, D+K, h, w]``."""
         middle = samples[:, samples.shape[1] // 2 : samples.shape[1] // 2 + 1]
-        neighbours = _sample_neighbors(middle, grid, self.propagate_neighbors).squeeze(1)
+        neighbours = _sample_neighbors(middle, grid, self.propagate_neighbors, align_corners=self.align_corners).squeeze(1)
         return torch.sort(torch.cat([samples, neighbours], dim=1), dim=1)[0]
 
     def _evaluate(
@@ -519,7 +575,8 @@ class PatchmatchStage(nn.Module):
         assert isinstance(similarity_sum, torch.Tensor)
         similarity = guide(similarity_sum / weight_sum, samples, iteration)
         cost = self.similarity_net(similarity)  # [B, D, h, w]
-        cost = (_sample_neighbors(cost, eval_grid, self.evaluate_neighbors) * weight).sum(dim=2)
+        around = _sample_neighbors(cost, eval_grid, self.evaluate_neighbors, align_corners=self.align_corners)
+        cost = (around * weight).sum(dim=2)
         return torch.softmax(cost, dim=1), view_weights
 
 
@@ -602,7 +659,22 @@ class PatchmatchNet(MVSModel):
                 (needs ``guided=True`` and guidance of stage 1).
             guided_init_samples: how many (of ``init_samples``): one at the hint, the rest in the band.
             guided_init_band: half-width of that band, a fraction of the inverse-depth range.
-            seed: seed of the training-time sampling generator.
+            seed: seed of the sampling generator (training, and ``eval_init="random"``).
+            propagate_initial: propagate at the first iteration of stage 1 too, onto the initial
+                samples (``init_samples + propagate_neighbors[0]`` hypotheses), as the authors'
+                code does; off by default (the initial samples already span the range).
+            neighbor_align_corners: sample the learned-neighbour grids (propagation, evaluation,
+                feature and depth weights) with ``align_corners=True``, so a neighbour at pixel
+                offset ``u`` is read at ``u`` (mvg). ``False`` reproduces the authors' code, whose
+                grids are normalised for ``True`` but sampled with ``False`` (a stretch of up to
+                half a pixel toward the borders); same cost either way.
+            eval_init: the in-stratum offsets of the initial samples in eval mode: ``"centre"``
+                (deterministic, mvg) or ``"random"`` (drawn from the model's generator, as the
+                authors' code draws them from the global RNG in eval mode too).
+            confidence_upsample: how the half-resolution confidence reaches the input resolution:
+                ``"bilinear"`` (mvg) or ``"nearest"`` (the authors' code).
+
+        ``mvg import-weights --format patchmatchnet`` sets the last four to the authors' behaviour.
         """
 
         interval_scale: tuple[float, float, float] = (0.025, 0.0125, 0.005)
@@ -618,6 +690,10 @@ class PatchmatchNet(MVSModel):
         guided_init_samples: int = 16
         guided_init_band: float = 0.05
         seed: int = 0
+        propagate_initial: bool = False
+        neighbor_align_corners: bool = True
+        eval_init: str = "centre"
+        confidence_upsample: str = "bilinear"
 
         def __post_init__(self) -> None:
             for name, kind in (
@@ -650,6 +726,30 @@ class PatchmatchNet(MVSModel):
                 )
             if not self.guided_init_band > 0:
                 raise ValueError(f"guided_init_band: expected a positive fraction, got {self.guided_init_band}")
+            for name, kind in (("propagate_initial", bool), ("neighbor_align_corners", bool)):
+                if not isinstance(getattr(self, name), kind):
+                    raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
+            if self.eval_init not in _EVAL_INITS:
+                raise ValueError(f"eval_init: expected one of {_EVAL_INITS}, got {self.eval_init!r}")
+            if self.confidence_upsample not in _CONFIDENCE_UPSAMPLES:
+                raise ValueError(
+                    f"confidence_upsample: expected one of {_CONFIDENCE_UPSAMPLES}, got {self.confidence_upsample!r}"
+                )
+
+        def propagating(self, index: int) -> bool:
+            """Whether stage ``index`` (0-based, coarse to fine) ever propagates (has ``prop_conv``)."""
+            last = len(STAGE_FACTORS) - 1
+            return any(
+                stage_propagates(
+                    it,
+                    iterations=self.iterations[index],
+                    propagate_neighbors=self.propagate_neighbors[index],
+                    coarsest=index == 0,
+                    finest=index == last,
+                    propagate_initial=self.propagate_initial,
+                )
+                for it in range(self.iterations[index])
+            )
 
     def __init__(self, config: PatchmatchNet.Config | None = None, *, guided: bool = False, guidance: GuidanceConfig | None = None) -> None:
         config = config or PatchmatchNet.Config()
@@ -671,21 +771,36 @@ class PatchmatchNet(MVSModel):
                 evaluate_neighbors=config.evaluate_neighbors[i],
                 coarsest=i == 0,
                 finest=i == len(STAGE_FACTORS) - 1,
+                propagate_initial=config.propagate_initial,
+                align_corners=config.neighbor_align_corners,
             )
             for i in range(len(STAGE_FACTORS))
         )
         self.refinement = Refinement()
         self._generators: dict[torch.device, torch.Generator] = {}
 
-    def reseed(self, seed: int | None = None) -> None:
-        """Restart the training-time sampling generator (from ``seed``, default ``Config.seed``)."""
+    def reseed(
+        self, seed: int | None = None, *, state: torch.Tensor | None = None, device: str | torch.device = "cpu"
+    ) -> None:
+        """Restart the sampling generator (from ``seed``, default ``Config.seed``).
+
+        Args:
+            seed: new ``Config.seed``.
+            state: instead, continue from this :meth:`torch.Generator.get_state` on ``device``
+                (e.g. the global RNG's state, to draw the samples another program drew).
+        """
         if seed is not None:
             self.config = dataclasses.replace(self.config, seed=int(seed))
         self._generators.clear()
+        if state is not None:
+            device = torch.device(device)
+            generator = torch.Generator(device=device)
+            generator.set_state(state)
+            self._generators[device] = generator
 
     def _generator(self, device: torch.device) -> torch.Generator | None:
-        """The training-time generator for ``device``; None in eval mode (deterministic samples)."""
-        if not self.training:
+        """The sampling generator for ``device``; None in eval mode with ``eval_init="centre"``."""
+        if not self.training and self.config.eval_init == "centre":
             return None
         if device not in self._generators:
             self._generators[device] = torch.Generator(device=device).manual_seed(self.config.seed)
@@ -744,7 +859,11 @@ class PatchmatchNet(MVSModel):
         assert depth is not None
         refined = self.refinement(images[:, 0], depth, depth_min, depth_max).squeeze(1)
         stage_depths["1"] = refined
-        confidence = upsample_map(photometric_confidence(score, 4), (height, width))
+        confidence = photometric_confidence(score, 4)
+        if self.config.confidence_upsample == "nearest":
+            confidence = F.interpolate(confidence.unsqueeze(1), size=(height, width), mode="nearest").squeeze(1)
+        else:
+            confidence = upsample_map(confidence, (height, width))
         return {
             "depth": refined,
             "confidence": confidence,
@@ -854,4 +973,5 @@ __all__ = [
     "initial_samples",
     "perturbed_samples",
     "propagation_offsets",
+    "stage_propagates",
 ]
