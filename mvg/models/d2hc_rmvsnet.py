@@ -16,6 +16,16 @@ Pipeline:
 3. A softmax over the ``D`` cost maps gives the probability volume (one channel), soft-argmin the
    depth, upsampled to the input resolution; the photometric confidence is MVSNet's.
 
+**The authors' model** (``mvg import-weights --format d2hc_rmvsnet``, yhw-yhw/D2HC-RMVSNet) differs
+in two places, each a ``Config`` option: its data loader standardises every image per channel
+(``image_normalization="per_image"``, here applied to the downsampled image the feature network
+sees, as upstream's training loader does), and its test-time network keeps the most probable
+hypothesis instead of the expected one, with that hypothesis' probability as the confidence
+(``depth_head="winner_take_all"``; in training mode the depth stays the differentiable
+soft-argmin, as upstream trains on the probability volume). Upstream's network runs at the
+resolution it is fed (its loader resizes the images); mvg's downsamples by 4 itself, so the
+authors' network on the downsampled image, with cameras at 1/4, is mvg's stage ``"4"``.
+
 **Memory.** Only one slice ``[B, 32, h, w]`` of the feature volume exists at a time; what
 grows with ``D`` is the single-channel cost ``[B, D, h, w]`` and, when training, what autograd
 keeps. With ``checkpoint_slices`` (default) each slice step is recomputed in the backward pass, so a
@@ -45,6 +55,12 @@ from mvg.modulation import GuidanceConfig, downsample_hints, guide_volume
 #: Feature resolution relative to the input.
 FEATURE_FACTOR = 4
 FEATURE_CHANNELS = 32
+#: ``Config.image_normalization`` values.
+IMAGE_NORMALIZATIONS = ("none", "per_image")
+#: ``Config.depth_head`` values.
+DEPTH_HEADS = ("soft_argmin", "winner_take_all")
+#: Added to the standard deviation by ``standardize_images`` (the authors' loader's constant).
+STD_EPS = 1e-8
 #: The recurrent U-Net's cells: input channels, hidden channels, scale relative to the features.
 LSTM_INPUT = (32, 16, 16, 32, 32)
 LSTM_HIDDEN = (16, 16, 16, 16, 8)
@@ -84,6 +100,41 @@ def downsample_images(images: torch.Tensor, factor: int) -> torch.Tensor:
     half = factor // 2
     out = F.avg_pool2d(images, 2 * half + 1, stride=factor, padding=half, count_include_pad=False)
     return out[..., : images.shape[-2] // factor, : images.shape[-1] // factor]
+
+
+def standardize_images(images: torch.Tensor) -> torch.Tensor:
+    """Each image and channel to zero mean and unit (population) variance.
+
+    ``(x - mean) / (std + STD_EPS)`` over the pixels of each image and channel, as the D2HC-RMVSNet
+    authors' data loaders prepare the network's input.
+
+    Args:
+        images: ``[N, C, H, W]``.
+
+    Returns:
+        ``[N, C, H, W]``.
+    """
+    mean = images.mean(dim=(-2, -1), keepdim=True)
+    std = images.var(dim=(-2, -1), unbiased=False, keepdim=True).sqrt()
+    return (images - mean) / (std + STD_EPS)
+
+
+def winner_take_all(cost: torch.Tensor, hypotheses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The most probable hypothesis per pixel and its probability.
+
+    Args:
+        cost: ``[B, D, h, w]`` regularised cost (logits of the probability volume).
+        hypotheses: ``[B, D]`` plane depths.
+
+    Returns:
+        ``(depth [B, h, w], confidence [B, h, w])``: the depth of the first hypothesis with the
+        highest cost, and its softmax probability.
+    """
+    index = cost.argmax(dim=1, keepdim=True)  # [B, 1, h, w], the first maximum
+    planes = hypotheses.to(cost.dtype)[:, :, None, None].expand_as(cost)
+    depth = torch.gather(planes, 1, index).squeeze(1)
+    confidence = torch.gather(torch.softmax(cost, dim=1), 1, index).squeeze(1)
+    return depth, confidence
 
 
 class DRENet(nn.Module):
@@ -187,12 +238,26 @@ class D2HCRMVSNet(MVSModel):
         checkpoint_slices: when training, recompute each slice step in the backward pass instead
             of storing its activations (same gradients, about 1.5x the time of a step, a quarter of
             the memory at 512x640 and 128 planes).
+        image_normalization: ``"none"`` feeds the downsampled ``[0, 1]`` images to the feature
+            network; ``"per_image"`` first standardises each image per channel
+            (:func:`standardize_images`, the authors' input).
+        depth_head: ``"soft_argmin"`` (the expected depth and MVSNet's 4-hypothesis confidence) or
+            ``"winner_take_all"`` (in eval mode the most probable hypothesis and its probability,
+            the authors' test-time output; in training mode the soft-argmin depth).
         """
 
         num_depths: int | None = None
         checkpoint_slices: bool = True
+        image_normalization: str = "none"
+        depth_head: str = "soft_argmin"
 
         def __post_init__(self) -> None:
+            if self.image_normalization not in IMAGE_NORMALIZATIONS:
+                raise ValueError(
+                    f"image_normalization: expected one of {list(IMAGE_NORMALIZATIONS)}, got {self.image_normalization!r}"
+                )
+            if self.depth_head not in DEPTH_HEADS:
+                raise ValueError(f"depth_head: expected one of {list(DEPTH_HEADS)}, got {self.depth_head!r}")
             if self.num_depths is not None and (isinstance(self.num_depths, bool) or int(self.num_depths) < 2):
                 raise ValueError(f"num_depths: expected None or an integer >= 2, got {self.num_depths!r}")
             if self.num_depths is not None:
@@ -218,6 +283,8 @@ class D2HCRMVSNet(MVSModel):
         cam_from_world = batch["cam_from_world"].to(device=device, dtype=dtype)
 
         small = downsample_images(images.reshape(b * v, *images.shape[2:]), FEATURE_FACTOR)
+        if self.config.image_normalization == "per_image":
+            small = standardize_images(small)
         features = self.feature(small).reshape(b, v, FEATURE_CHANNELS, *small.shape[-2:])
         size = tuple(features.shape[-2:])
         hints = self.hints(batch)
@@ -244,10 +311,15 @@ class D2HCRMVSNet(MVSModel):
             else:
                 cost, state = self._slice_step(plane, state, slice_args, guide_args)
             costs.append(cost)
-        probability = torch.softmax(torch.cat(costs, dim=1), dim=1)  # [B, D, h, w]
-        depth_small = soft_argmin(probability, hypotheses)
+        cost = torch.cat(costs, dim=1)  # [B, D, h, w]
+        if self.config.depth_head == "winner_take_all" and not self.training:
+            depth_small, confidence_small = winner_take_all(cost, hypotheses)
+        else:
+            probability = torch.softmax(cost, dim=1)
+            depth_small = soft_argmin(probability, hypotheses)
+            confidence_small = photometric_confidence(probability, 4)
         depth = upsample_map(depth_small, (height, width))
-        confidence = upsample_map(photometric_confidence(probability, 4), (height, width))
+        confidence = upsample_map(confidence_small, (height, width))
         return {
             "depth": depth,
             "confidence": confidence,
@@ -309,7 +381,7 @@ class D2HCRMVSNet(MVSModel):
         for i, src in enumerate(sources, start=1):
             warped = warp_to_reference(
                 src, intrinsics[:, i], cam_from_world[:, i], intrinsics[:, 0], cam_from_world[:, 0], plane,
-                ref_size=tuple(ref.shape[-2:]),
+                ref_size=(ref.shape[-2], ref.shape[-1]),
             )[:, :, 0]
             squared = (warped - ref) ** 2
             weighted = (1.0 + self.gate(squared)) * squared
@@ -336,4 +408,6 @@ __all__ = [
     "GateNet",
     "RecurrentUNet",
     "downsample_images",
+    "standardize_images",
+    "winner_take_all",
 ]
