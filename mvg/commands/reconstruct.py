@@ -10,8 +10,8 @@ Without ``--ckpt`` the guided demo network shipped with mvg (``mvg/checkpoints/d
 is used; ``--baseline NAME`` uses a no-network baseline of :mod:`mvg.baselines` instead (the
 hints filled; ``--guidance`` and ``--density`` required, confidence 1, so ``--min-confidence``
 keeps every pixel and the fusion filters by geometric consistency alone). Writes
-``OUT/fused.ply``, ``OUT/depth_est/*.pfm``, ``OUT/confidence/*.pfm`` and ``OUT/pictures/*.png`` (depth in the turbo colormap). The fusion thresholds default to
-PatchmatchNet's (used by the paper).
+``OUT/fused.ply``, ``OUT/depth_est/*.pfm``, ``OUT/confidence/*.pfm`` and ``OUT/pictures/*.png``
+(depth in the turbo colormap). The fusion thresholds default to PatchmatchNet's (used by the paper).
 """
 
 from __future__ import annotations
