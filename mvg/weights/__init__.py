@@ -21,6 +21,17 @@ A format module defines:
     the weights under mvg's key names (unmatched upstream keys are left out; the caller reports
     them).
 
+Optional, for a format whose files hold one of several networks under its own wrapper:
+
+``RAW_KEYS = True``
+    ``matches``, ``model_config`` and ``convert`` see the keys as stored, not prefix-stripped (the
+    format recognises its own wrapper, e.g. the ``model.model.`` of a Lightning module). A file
+    that such a format matches is refused by the other formats, naming it.
+``model_name(state_dict) -> str``
+    the mvg network, when it depends on the file (instead of ``MODEL``).
+``guidance(state_dict) -> GuidanceConfig``
+    the guidance of a guided import when the caller gives none.
+
 >>> from mvg.weights import import_weights  # doctest: +SKIP
 >>> model = import_weights("params_000007.ckpt", "patchmatchnet")  # doctest: +SKIP
 """
@@ -62,10 +73,19 @@ def _available_formats() -> dict[str, ModuleType]:
     return found
 
 
+def _keys_seen_by(module: ModuleType, keys: Any) -> set[str]:
+    """The keys a format's ``matches`` sees: as stored for a ``RAW_KEYS`` format, else prefix-stripped."""
+    from mvg.weights.common import strip_prefixes
+
+    if getattr(module, "RAW_KEYS", False):
+        return set(keys)
+    return set(strip_prefixes(dict.fromkeys(keys)))
+
+
 def detect_formats(keys: Any) -> list[str]:
-    """The formats whose key pattern ``keys`` (prefix-stripped upstream names) matches."""
-    key_set = set(keys)
-    return [name for name, module in _available_formats().items() if module.matches(key_set)]
+    """The formats whose key pattern ``keys`` (upstream names, as stored or prefix-stripped) matches."""
+    key_list = list(keys)
+    return [name for name, module in _available_formats().items() if module.matches(_keys_seen_by(module, key_list))]
 
 
 def import_weights(
@@ -92,10 +112,10 @@ def import_weights(
         CheckpointError: the file is not readable, or its keys or shapes do not fit the format
             (the message names them, and the format the keys look like if another).
     """
-    from mvg.weights.common import read_upstream_state_dict, strip_prefixes
+    from mvg.weights.common import read_upstream_state_dict
 
     module = format_module(format)
-    state = strip_prefixes(read_upstream_state_dict(path, trust_pickle=trust_pickle))
+    state = read_upstream_state_dict(path, trust_pickle=trust_pickle)
     return build_imported(state, format, module=module, path=Path(path), guided=guided, guidance=guidance, **config)
 
 
@@ -109,23 +129,41 @@ def build_imported(
     guidance: Any = None,
     **config: Any,
 ) -> Any:
-    """:func:`import_weights` on a state dict already read and prefix-stripped."""
+    """:func:`import_weights` on a state dict already read (keys as stored, or prefix-stripped)."""
     from mvg.errors import CheckpointError
     from mvg.models import build_model
-    from mvg.weights.common import ConversionError, load_converted
+    from mvg.weights.common import ConversionError, load_converted, strip_prefixes
 
     module = module or format_module(format)
+    stored = state
+    raw_keys = getattr(module, "RAW_KEYS", False)
+    if not raw_keys:
+        state = strip_prefixes(stored)
     if not module.matches(set(state)):
-        others = [name for name in detect_formats(state) if name != format]
+        others = [name for name in detect_formats(stored) if name != format]
         hint = f"; its keys look like format {others[0]!r}" if others else ""
         sample = sorted(state)[:3]
         raise CheckpointError(f"{path}: not a {format!r} checkpoint (keys such as {sample}){hint}")
+    if not raw_keys:
+        # A file that a format with its own wrapper recognises is that format's (same networks, other rules).
+        specific = [
+            name for name, other in _available_formats().items()
+            if name != format and getattr(other, "RAW_KEYS", False) and other.matches(set(stored))
+        ]  # fmt: skip
+        if specific:
+            raise CheckpointError(
+                f"{path}: its keys look like format {specific[0]!r}, not {format!r} "
+                f"(keys such as {sorted(stored)[:2]}); import it with format {specific[0]!r}"
+            )
     try:
         model_config = {**module.model_config(state), **config}
         converted = module.convert(state)
+        name = module.model_name(state) if hasattr(module, "model_name") else module.MODEL
+        if guided and guidance is None and hasattr(module, "guidance"):
+            guidance = module.guidance(state)
     except ConversionError as exc:
         raise CheckpointError(f"{path}: does not fit the {format!r} format: {exc}") from None
-    model = build_model(module.MODEL, guided=guided, guidance=guidance, **model_config)
+    model = build_model(name, guided=guided, guidance=guidance, **model_config)
     load_converted(model, converted, path=path, format=format)
     return model
 

@@ -1,0 +1,228 @@
+"""``mvg import-weights --format guided_mvs --guided``: the authors' guided networks, reproduced.
+
+Each fixture ``tests/fixtures/upstream/guided_mvs_<network>.pt`` (made by ``make_guided_mvs.py``
+from andreaconti/multi-view-guided-multi-view-stereo at the commit it records) holds the authors'
+seeded network under the keys of their released Lightning files (``model.model.<key>``), a
+1-sample 3-view 64x96 input with a 3 % hint map, and the network's eval-mode outputs with the
+hints, without them, and under PyTorch 1.8's ``grid_sample`` default.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from mvg.checkpoint import load_model
+from mvg.cli import main as cli_main
+from mvg.errors import CheckpointError
+from mvg.modulation import GuidanceConfig
+from mvg.weights import build_imported, detect_formats, import_weights
+from mvg.weights import guided_mvs as fmt
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures" / "upstream"
+RTOL = 1e-4
+#: The authors' stage names -> mvg's stage keys (per network).
+STAGES = {
+    "mvsnet": {"stage_0": "1"},
+    "cas_mvsnet": {"stage_2": "4", "stage_1": "2", "stage_0": "1"},
+    "ucsnet": {"stage_2": "4", "stage_1": "2", "stage_0": "1"},
+    "d2hc_rmvsnet": {"stage_0": "1"},
+}
+VERIFIED = sorted(STAGES)
+
+
+def load_fixture(network: str) -> dict:
+    path = FIXTURES / f"guided_mvs_{network}.pt"
+    if not path.is_file():
+        pytest.skip(f"{path.name} is absent (make_guided_mvs.py writes it)")
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def released_checkpoint(fixture: dict, path: Path, state: dict | None = None) -> Path:
+    """``state`` (default: the fixture's) as the authors' Lightning ``on_train_end`` saves it."""
+    state = fixture["state_dict"] if state is None else state
+    weights = {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+    torch.save({"global_step": 1000, "state_dict": weights}, path)
+    return path
+
+
+def mvg_batch(fixture: dict, *, hints: bool = True) -> dict:
+    inputs = fixture["inputs"]
+    batch = {k: inputs[k] for k in ("intrinsics", "cam_from_world", "depth_values", "depth_min", "depth_max")}
+    batch["images"] = inputs["images_u8"].float() / 255.0
+    batch["hints"] = inputs["hints"] if hints else torch.zeros_like(inputs["hints"])
+    return batch
+
+
+def relative_error(actual: torch.Tensor, expected: torch.Tensor) -> float:
+    assert actual.shape == expected.shape, (actual.shape, expected.shape)
+    return float((actual - expected).abs().max() / expected.abs().max().clamp_min(1e-12))
+
+
+def run(model: torch.nn.Module, batch: dict) -> dict:
+    with torch.no_grad():
+        return model.eval()(batch)
+
+
+def check_outputs(network: str, outputs: dict, expected: dict, rtol: float = RTOL) -> None:
+    for theirs, ours in STAGES[network].items():
+        err = relative_error(outputs["stage_depths"][ours], expected[theirs])
+        assert err < rtol, f"{network} stage {theirs} (mvg {ours}): max relative difference {err:.3g}"
+    assert relative_error(outputs["depth"], expected["stage_0"]) < rtol
+    conf = float((outputs["confidence"] - expected["confidence"]).abs().max())
+    assert conf < rtol, f"{network} confidence: max abs difference {conf:.3g}"
+
+
+@pytest.mark.parametrize("network", VERIFIED)
+def test_fixture_is_meaningful(network):
+    """The commit is recorded, the file is small, and the hints move the authors' depth."""
+    fixture = load_fixture(network)
+    assert fixture["upstream"]["commit"] == fmt.SOURCE["commit"] and fixture["network"] == network
+    assert (FIXTURES / f"guided_mvs_{network}.pt").stat().st_size < 1_000_000
+    assert all(k.startswith("model.model.") for k in fixture["state_dict"])
+    density = float((fixture["inputs"]["hints"] > 0).float().mean())
+    assert 0.02 < density < 0.04
+    moved = (fixture["outputs"]["stage_0"] - fixture["outputs_unguided"]["stage_0"]).abs().max()
+    assert float(moved) > 0.1
+
+
+@pytest.mark.parametrize("network", VERIFIED)
+def test_guided_import_reproduces_the_authors_network(network, tmp_path):
+    """Through the whole import path, from a file laid out as the released checkpoints."""
+    fixture = load_fixture(network)
+    model = import_weights(released_checkpoint(fixture, tmp_path / "model.ckpt"), "guided_mvs", guided=True)
+    assert model.name == network and model.guided
+    assert model.guidance == GuidanceConfig.reference()
+    guided = run(model, mvg_batch(fixture))
+    check_outputs(network, guided, fixture["outputs"])
+    # The modulation itself: what the hints change, mvg against the authors' (1 % of its size).
+    unguided = run(model, mvg_batch(fixture, hints=False))
+    check_outputs(network, unguided, fixture["outputs_unguided"])
+    ours = guided["depth"] - unguided["depth"]
+    theirs = fixture["outputs"]["stage_0"] - fixture["outputs_unguided"]["stage_0"]
+    assert relative_error(ours, theirs) < 1e-2
+
+
+@pytest.mark.parametrize("network", VERIFIED)
+def test_pytorch_1_8_grid_sample_default_is_not_reproduced(network):
+    """The authors ran PyTorch 1.8 (grid_sample align_corners=False under a warp normalised for
+    True); mvg's warp is the True one, so those outputs differ (documented, see the module)."""
+    fixture = load_fixture(network)
+    outputs = run(build_imported(fixture["state_dict"], "guided_mvs", guided=True), mvg_batch(fixture))
+    assert relative_error(outputs["depth"], fixture["outputs_align_corners_false"]["stage_0"]) > 10 * RTOL
+
+
+@pytest.mark.parametrize("network", VERIFIED)
+def test_detection_and_conversion(network):
+    fixture = load_fixture(network)
+    state = fixture["state_dict"]
+    assert fmt.detect_network(state) == network
+    assert fmt.model_name(state) == network
+    assert "guided_mvs" in detect_formats(state)
+    # A hub SimpleInterfaceNet's state dict (one "model." level) is read too.
+    hub = {k[len("model.") :]: v for k, v in state.items()}
+    assert fmt.detect_network(hub) == network
+    # The bare network (no wrapper) is the upstream format's, not this one.
+    bare = {k[len("model.model.") :]: v for k, v in state.items()}
+    assert not fmt.matches(set(bare))
+
+
+def test_regularisers_are_reordered_coarse_first():
+    """The authors build CAS-MVSNet's regulariser list fine to coarse: their index 2 is the coarsest stage."""
+    fixture = load_fixture("cas_mvsnet")
+    state = fixture["state_dict"]
+    converted = fmt.convert(state)
+    theirs = state["model.model.cost_regularization.2.conv0.conv.weight"]
+    assert theirs.shape[1] == 32  # the 1/4-resolution features
+    assert torch.equal(converted["regularizers.0.conv0.0.weight"], theirs)
+
+
+def test_mvsnet_cost_convolution_is_not_negated():
+    """The authors regress softmax(-cost), as mvg: their last convolution is taken as is."""
+    fixture = load_fixture("mvsnet")
+    converted = fmt.convert(fixture["state_dict"])
+    assert torch.equal(converted["regularizer.prob.weight"], fixture["state_dict"]["model.model.cost_regularization.prob.weight"])
+    config = fmt.model_config(fixture["state_dict"])
+    assert config["loss_stage"] == "1"
+
+
+def test_d2hc_settings_are_the_authors():
+    config = fmt.model_config(load_fixture("d2hc_rmvsnet")["state_dict"])
+    assert config["image_normalization"] == "none" and config["depth_head"] == "soft_argmin"
+
+
+@pytest.mark.parametrize("network", VERIFIED)
+def test_guided_mvs_file_given_as_another_format_names_guided_mvs(network):
+    fixture = load_fixture(network)
+    upstream = fmt.NETWORKS[network][1]
+    with pytest.raises(CheckpointError, match=r"its keys look like format 'guided_mvs'"):
+        build_imported(fixture["state_dict"], upstream)
+
+
+def test_another_format_given_as_guided_mvs_names_it():
+    fixture = load_fixture("mvsnet")
+    bare = {k[len("model.model.") :]: v for k, v in fixture["state_dict"].items()}
+    with pytest.raises(CheckpointError, match=r"not a 'guided_mvs' checkpoint.*look like format 'mvsnet_pytorch'"):
+        build_imported(bare, "guided_mvs")
+
+
+def _error(state: dict) -> str:
+    with pytest.raises(CheckpointError) as info:
+        build_imported(state, "guided_mvs", guided=True)
+    return str(info.value)
+
+
+def test_missing_key_is_named():
+    state = dict(load_fixture("ucsnet")["state_dict"])
+    del state["model.model.cost_regularization.1.conv0.bn.running_var"]
+    message = _error(state)
+    assert "missing" in message and "regularizers.1.conv0.1.running_var" in message
+
+
+def test_unknown_key_is_named():
+    state = dict(load_fixture("mvsnet")["state_dict"])
+    state["model.model.cost_regularization.conv12.conv.weight"] = torch.zeros(8, 8, 3, 3, 3)
+    message = _error(state)
+    assert "unknown keys" in message and "cost_regularization.conv12.conv.weight" in message
+
+
+def test_wrong_shape_is_named():
+    state = dict(load_fixture("cas_mvsnet")["state_dict"])
+    state["model.model.feature.out1.weight"] = torch.zeros(32, 16, 1, 1)
+    message = _error(state)
+    assert "wrong shapes" in message and "[32, 16, 1, 1]" in message
+
+
+def test_several_wrappers_deep_is_refused():
+    state = {f"model.{k}": v for k, v in load_fixture("d2hc_rmvsnet")["state_dict"].items()}
+    assert not fmt.matches(set(state))
+    assert "not a 'guided_mvs' checkpoint" in _error(state)
+
+
+def test_cli_writes_a_checkpoint_mvg_loads(tmp_path, capsys):
+    fixture = load_fixture("cas_mvsnet")
+    ckpt = released_checkpoint(fixture, tmp_path / "model.ckpt")
+    out = tmp_path / "imported.pt"
+    argv = ["import-weights", "--format", "guided_mvs", "--guided", "--ckpt", str(ckpt), "--out", str(out)]
+    assert cli_main(argv) == 0
+    assert "cas_mvsnet, guided" in capsys.readouterr().out
+    model, checkpoint = load_model(out)
+    assert checkpoint["extra"]["imported_from"]["source"]["commit"] == fmt.SOURCE["commit"]
+    assert model.guidance == GuidanceConfig.reference()
+    check_outputs("cas_mvsnet", run(model, mvg_batch(fixture)), fixture["outputs"])
+
+
+def test_cli_writes_nothing_on_error(tmp_path, capsys):
+    fixture = load_fixture("d2hc_rmvsnet")
+    state = dict(fixture["state_dict"])
+    del state["model.model.gatenet.2.weight"]
+    ckpt = released_checkpoint(fixture, tmp_path / "broken.ckpt", state)
+    out = tmp_path / "imported.pt"
+    argv = ["import-weights", "--format", "guided_mvs", "--guided", "--ckpt", str(ckpt), "--out", str(out)]
+    assert cli_main(argv) != 0
+    assert "gate.out.weight" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == [ckpt]
