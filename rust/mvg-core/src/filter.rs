@@ -214,13 +214,15 @@ fn rows3(m: &nalgebra::Matrix3<f64>) -> [[f64; 3]; 3] {
 #[inline]
 fn order_disagrees(du: i64, dv: i64, a: [f64; 3], b: [f64; 3]) -> bool {
     let cx = a[0] * b[2] - a[2] * b[0];
-    if (du > 0 && cx < 0.0) || (du < 0 && cx > 0.0) {
-        return true;
-    }
     let ha = (a[0] * a[0] + a[2] * a[2]).sqrt();
     let hb = (b[0] * b[0] + b[2] * b[2]).sqrt();
     let cy = a[1] * hb - ha * b[1];
-    (dv > 0 && cy < 0.0) || (dv < 0 && cy > 0.0)
+    // Both orders at once, without branches: the outcomes are as good as random where views
+    // disagree, so a branch per comparison would be mispredicted half the time.
+    ((du > 0) & (cx < 0.0))
+        | ((du < 0) & (cx > 0.0))
+        | ((dv > 0) & (cy < 0.0))
+        | ((dv < 0) & (cy > 0.0))
 }
 
 /// Two f64 lanes, added and multiplied lane by lane: one SSE2 instruction on x86-64 (where
@@ -557,13 +559,17 @@ fn window_minima(row: &[f32], r: usize, out: &mut [f32], run: &mut [f32], next: 
     }
 }
 
-/// [`window_minima`] of the rows `v - r ..= v + r` of the row `v` being swept, for the angle
-/// test's window: row `y` is kept in slot `y % slots` of a ring of `slots >= 2 r + 1` rows.
+/// The rows `v - r ..= v + r` of the row `v` being swept, as the angle test needs them: their
+/// [`window_minima`], and the sub-pixel offset `(dx, dy)` of the hint at each pixel that holds
+/// one (zero for a reference hint; entries of pixels without a hint are stale), so that a
+/// neighbour's position is one load however many hints its row holds. Row `y` is kept in slot
+/// `y % slots` of rings of `slots >= 2 r + 1` rows.
 struct Minima {
     r: usize,
     width: usize,
     mask: usize,
     values: Vec<f32>,
+    offsets: Vec<[f32; 2]>,
     /// The next row to compute.
     next_row: usize,
     run: Vec<f32>,
@@ -578,27 +584,33 @@ impl Minima {
             width,
             mask: slots - 1,
             values: vec![0.0; slots * width],
+            offsets: vec![[0.0; 2]; slots * width],
             next_row: start.saturating_sub(r),
             run: vec![0.0; width + 2 * r],
             next: vec![0.0; width + 2 * r],
         }
     }
 
-    /// Computes the rows `v - r ..= v + r` not yet computed (clipped to the `depth` map's rows).
-    fn advance(&mut self, v: usize, depth: &[f32]) {
+    /// Computes the rows `v - r ..= v + r` of `map` not yet computed (clipped to its rows).
+    fn advance(&mut self, v: usize, map: &HintMap<'_>) {
         let w = self.width;
-        let end = (v + self.r + 1).min(depth.len() / w);
+        let end = (v + self.r + 1).min(map.height);
         self.next_row = self.next_row.max(v.saturating_sub(self.r));
         while self.next_row < end {
             let (y, slot) = (self.next_row, self.next_row & self.mask);
             let out = &mut self.values[slot * w..(slot + 1) * w];
             window_minima(
-                &depth[y * w..(y + 1) * w],
+                &map.depth[y * w..(y + 1) * w],
                 self.r,
                 out,
                 &mut self.run,
                 &mut self.next,
             );
+            let offsets = &mut self.offsets[slot * w..(slot + 1) * w];
+            map.references.for_each_in_row(y, |u| offsets[u] = [0.0; 2]);
+            for hit in map.row_winners(y) {
+                offsets[hit.col as usize] = [hit.dx, hit.dy];
+            }
             self.next_row += 1;
         }
     }
@@ -608,13 +620,30 @@ impl Minima {
     fn at(&self, y: usize, u: usize) -> f32 {
         self.values[(y & self.mask) * self.width + u]
     }
+
+    /// Sub-pixel position `(x, y)` of the hint at (row `y`, column `u`), a pixel that holds one:
+    /// its pixel centre for a reference hint (`u + 0.0` is `u`), else where the projected hint
+    /// landed.
+    #[inline]
+    fn position(&self, y: usize, u: usize) -> (f64, f64) {
+        let [dx, dy] = self.offsets[(y & self.mask) * self.width + u];
+        (u as f64 + f64::from(dx), y as f64 + f64::from(dy))
+    }
 }
 
 /// An `f32` bound above every `dq` with `dp - dq > gap` (in f64): the f32 just above
 /// `dp - gap`, raised by two more steps to cover the rounding of both subtractions.
 #[inline]
 fn nearer_bound(dp: f64, gap: f64) -> f32 {
-    ((dp - gap) as f32).next_up().next_up()
+    let x = (dp - gap) as f32;
+    // For +0 and the positive finite floats below the largest, two steps up are two units of
+    // the bit pattern (the step from the float below the largest lands on +inf, as
+    // `next_up` does); the rest (negative, the largest, inf) take `next_up`.
+    if x.to_bits() < f32::MAX.to_bits() {
+        f32::from_bits(x.to_bits() + 2)
+    } else {
+        x.next_up().next_up()
+    }
 }
 
 impl Clean<'_, '_> {
@@ -649,18 +678,30 @@ impl Clean<'_, '_> {
             .max(self.params.relative_depth_gap * dp);
         let r = self.params.window / 2;
         let (u0, u1) = columns(up, r, w);
-        let mut direction_p = None;
         let below = nearer_bound(dp, gap);
-        let rows = vp.saturating_sub(r)..(vp + r + 1).min(h);
-        // Rarely true (a nearer neighbour in the window), so well predicted.
-        let nearer = |vq: usize| minima.at(vq, up) < below;
-        if !rows.clone().fold(false, |any, vq| any | nearer(vq)) {
+        // Bit k: row `lo + k` of the window holds a hint below the bound. One data-dependent
+        // branch per hint (is there any), then one per such row, however the rows alternate.
+        let lo = vp.saturating_sub(r);
+        let mut nearer_rows = (lo..(vp + r + 1).min(h))
+            .enumerate()
+            .fold(0u64, |bits, (k, vq)| {
+                bits | (u64::from(minima.at(vq, up) < below) << k)
+            });
+        if nearer_rows == 0 {
             return false;
         }
-        for vq in rows {
-            if !nearer(vq) {
-                continue;
-            }
+        // The direction to p, needed by nearly every hint with a row below the bound.
+        let centre = self.centres[hit.view as usize];
+        let pp = back_project(
+            &self.k_inv,
+            up as f64 + f64::from(hit.dx),
+            vp as f64 + f64::from(hit.dy),
+            dp,
+        );
+        let a = [pp[0] - centre[0], pp[1] - centre[1], pp[2] - centre[2]];
+        while nearer_rows != 0 {
+            let vq = lo + nearer_rows.trailing_zeros() as usize;
+            nearer_rows &= nearer_rows - 1;
             let row = &map.depth[vq * w..(vq + 1) * w];
             let mut candidates = below_mask(row, (u0, u1), below);
             while candidates != 0 {
@@ -671,18 +712,7 @@ impl Clean<'_, '_> {
                 if !(dp - dq > gap) {
                     continue;
                 }
-
-                let centre = self.centres[hit.view as usize];
-                let a = *direction_p.get_or_insert_with(|| {
-                    let pp = back_project(
-                        &self.k_inv,
-                        up as f64 + f64::from(hit.dx),
-                        vp as f64 + f64::from(hit.dy),
-                        dp,
-                    );
-                    [pp[0] - centre[0], pp[1] - centre[1], pp[2] - centre[2]]
-                });
-                let (xq, yq) = map.position(vq, uq);
+                let (xq, yq) = minima.position(vq, uq);
                 let qq = back_project(&self.k_inv, xq, yq, dq);
                 let b = [qq[0] - centre[0], qq[1] - centre[1], qq[2] - centre[2]];
                 if order_disagrees(up as i64 - uq as i64, vp as i64 - vq as i64, a, b) {
@@ -751,7 +781,7 @@ impl Clean<'_, '_> {
             }
             let winners = self.map.row_winners(v);
             if !winners.is_empty() {
-                minima.advance(v, self.map.depth);
+                minima.advance(v, self.map);
             }
             for hit in winners {
                 if self.occluded(hit, &minima)
@@ -965,6 +995,28 @@ mod tests {
                 }
                 dq = dq.next_up();
             }
+        }
+    }
+
+    #[test]
+    fn the_nearer_bound_is_two_steps_up() {
+        let below_max = f32::MAX.next_down();
+        for x in [
+            0.0f32,
+            -0.0,
+            f32::from_bits(1),
+            f32::MIN_POSITIVE,
+            1.0,
+            7.25,
+            below_max.next_down(),
+            below_max,
+            f32::MAX,
+            f32::INFINITY,
+            -1.0,
+            -f32::from_bits(1),
+        ] {
+            let got = nearer_bound(f64::from(x), 0.0);
+            assert_eq!(got.to_bits(), x.next_up().next_up().to_bits(), "{x}");
         }
     }
 

@@ -80,19 +80,6 @@ impl<'a> HintMap<'a> {
         &self.winners[self.starts[v]..self.starts[v + 1]]
     }
 
-    /// Sub-pixel position `(x, y)` of the hint at (row `v`, column `u`): the pixel centre for a
-    /// reference hint (or no hint), else where the projected hint landed.
-    pub fn position(&self, v: usize, u: usize) -> (f64, f64) {
-        let centre = (u as f64, v as f64);
-        if self.references.contains(v, u) {
-            return centre;
-        }
-        match self.row_winners(v).iter().find(|h| h.col as usize == u) {
-            Some(h) => (centre.0 + f64::from(h.dx), centre.1 + f64::from(h.dy)),
-            None => centre,
-        }
-    }
-
     /// Removes the hints at the given pixels.
     pub fn remove(&mut self, pixels: &[u32]) {
         for &p in pixels {
