@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import io
 import logging
 import math
@@ -258,6 +259,33 @@ def build_network(config: ExperimentConfig) -> torch.nn.Module:
         )
 
 
+def with_init_options(config: ExperimentConfig, checkpoint: Mapping[str, Any]) -> ExperimentConfig:
+    """``config`` with the network options of an ``--init`` checkpoint that ``config`` leaves unset.
+
+    The fields of the checkpoint network's ``Config`` that differ from their defaults (its
+    architecture, or the upstream-exact options of an imported network) become ``model.options``
+    unless ``config`` names them, so a run started from the weights builds the network they fit.
+    """
+    from mvg.models import model_class
+
+    saved = checkpoint["model"].get("config") or {}
+    defaults = {
+        f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        for f in dataclasses.fields(model_class(config.model.name).Config)  # type: ignore[attr-defined]
+        if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+    }
+    carried = {
+        key: list(value) if isinstance(value, tuple) else value
+        for key, value in saved.items()
+        if key not in config.model.options and (key not in defaults or value != defaults[key])
+    }
+    if not carried:
+        return config
+    log.info("model options from the --init checkpoint: %s", ", ".join(f"{k}={v}" for k, v in carried.items()))
+    model = dataclasses.replace(config.model, options={**carried, **config.model.options})
+    return dataclasses.replace(config, model=model)
+
+
 def _prefixes(names: Sequence[str]) -> str:
     """``["a.b.w", "a.b.v", "c.w"]`` -> ``"a.b.*, c.*"`` (the modules of parameter names)."""
     return ", ".join(sorted({n.rsplit(".", 1)[0] + ".*" for n in names}))
@@ -486,6 +514,8 @@ def train(
             model and data sections, batch size and seed must be unchanged (``iters`` may grow).
         init: a checkpoint whose weights initialise the network (fine-tuning, e.g.
             BlendedMVG -> DTU); optimizer and step start afresh. Not combined with ``resume``.
+            The network options it was built with carry over unless ``config`` sets them
+            (:func:`with_init_options`).
         progress: show a progress bar (rank 0, on a terminal).
 
     Returns:
@@ -501,6 +531,8 @@ def train(
         raise ValueError("amp: mixed precision needs a CUDA device (use --device cuda or drop --amp)")
     resume_path, ckpt = _resume_checkpoint(config, resume)
     init_from = None if init is None else (Path(init), load_checkpoint(init, model_name=config.model.name))
+    if init_from is not None:
+        config = with_init_options(config, init_from[1])
     with _process_group(dist, device), torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(tc.seed)
         trainer = _Trainer(config, dist, device, amp, init=init_from)

@@ -36,8 +36,9 @@ restarts it, or continues a given generator state); the global RNG is never used
 
 **The authors' code** (github.com/FangjinhuaWang/PatchmatchNet) is reproduced with
 ``propagate_initial=True, neighbor_align_corners=False, eval_init="random",
-confidence_upsample="nearest"`` (what ``mvg import-weights --format patchmatchnet`` sets); the
-defaults differ there on purpose and cost no more (``propagate_initial`` adds hypotheses).
+confidence_upsample="nearest", pose_inverse="general"`` (what ``mvg import-weights --format
+patchmatchnet`` sets). The defaults keep mvg's own choices; of these options only
+``propagate_initial`` costs time (``propagate_neighbors[0]`` more hypotheses at the first iteration).
 
 Config lists are ordered coarse to fine (stage 1 = 1/8). The authors' lists are ordered fine to
 coarse: their ``interval_scale [0.005, 0.0125, 0.025]`` is our ``(0.025, 0.0125, 0.005)``, and so on.
@@ -69,6 +70,7 @@ _PROPAGATE_NEIGHBORS = (0, 4, 8, 16)
 _EVALUATE_NEIGHBORS = (9, 17)
 _EVAL_INITS = ("centre", "random")
 _CONFIDENCE_UPSAMPLES = ("bilinear", "nearest")
+_POSE_INVERSES = ("rigid", "general")
 
 # A similarity volume gets the view-weighted mean of per-view similarities; this keeps the
 # denominator positive where every view weight vanishes.
@@ -626,6 +628,19 @@ class Refinement(nn.Module):
 # --------------------------------------------------------------------------------------------
 
 
+def _poses_from_reference(cam_from_world: torch.Tensor) -> torch.Tensor:
+    """``[B, V, 4, 4]`` poses re-expressed in the reference camera's frame, through a general inverse.
+
+    View ``v`` becomes ``cam_from_world[:, v] @ inverse(cam_from_world[:, 0])`` (the reference the
+    identity), so the warp's rigid inverse of the reference pose is exact; this is the authors'
+    ``src_proj @ inverse(ref_proj)`` also for rotations that are not quite orthonormal.
+    """
+    ref_from_world = torch.linalg.inv(cam_from_world[:, 0])
+    out = cam_from_world @ ref_from_world.unsqueeze(1)
+    out[:, 0] = torch.eye(4, dtype=out.dtype, device=out.device)
+    return out
+
+
 def _triple(value: Sequence[Any], name: str, kind: type) -> tuple[Any, ...]:
     if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 3:
         raise ValueError(f"{name}: expected 3 values (stages coarse to fine), got {value!r}")
@@ -673,8 +688,12 @@ class PatchmatchNet(MVSModel):
                 authors' code draws them from the global RNG in eval mode too).
             confidence_upsample: how the half-resolution confidence reaches the input resolution:
                 ``"bilinear"`` (mvg) or ``"nearest"`` (the authors' code).
+            pose_inverse: ``"rigid"`` (mvg's warp inverts the reference pose as ``R^T, -R^T t``) or
+                ``"general"`` (a general 4x4 inverse, as the authors' code inverts its projection
+                matrices); they differ only for poses whose rotations are not orthonormal (e.g.
+                round-off in stored poses, about 1e-5 relative in depth on the HoloLens frames).
 
-        ``mvg import-weights --format patchmatchnet`` sets the last four to the authors' behaviour.
+        ``mvg import-weights --format patchmatchnet`` sets the last five to the authors' behaviour.
         """
 
         interval_scale: tuple[float, float, float] = (0.025, 0.0125, 0.005)
@@ -694,6 +713,7 @@ class PatchmatchNet(MVSModel):
         neighbor_align_corners: bool = True
         eval_init: str = "centre"
         confidence_upsample: str = "bilinear"
+        pose_inverse: str = "rigid"
 
         def __post_init__(self) -> None:
             for name, kind in (
@@ -735,6 +755,8 @@ class PatchmatchNet(MVSModel):
                 raise ValueError(
                     f"confidence_upsample: expected one of {_CONFIDENCE_UPSAMPLES}, got {self.confidence_upsample!r}"
                 )
+            if self.pose_inverse not in _POSE_INVERSES:
+                raise ValueError(f"pose_inverse: expected one of {_POSE_INVERSES}, got {self.pose_inverse!r}")
 
         def propagating(self, index: int) -> bool:
             """Whether stage ``index`` (0-based, coarse to fine) ever propagates (has ``prop_conv``)."""
@@ -818,6 +840,8 @@ class PatchmatchNet(MVSModel):
             raise ValueError("batch['depth_min'/'depth_max']: expected 0 < depth_min < depth_max")
         intrinsics = batch["intrinsics"].to(device=device, dtype=dtype)
         cam_from_world = batch["cam_from_world"].to(device=device, dtype=dtype)
+        if self.config.pose_inverse == "general":
+            cam_from_world = _poses_from_reference(cam_from_world)
         hints = self.hints(batch)
 
         pyramid = self.feature(images.reshape(b * v, *images.shape[2:]))

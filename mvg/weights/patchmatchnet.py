@@ -15,7 +15,7 @@ uses, which are dropped:
 
 :func:`model_config` sets the PatchmatchNet options that reproduce upstream's computation
 (``propagate_initial``, ``neighbor_align_corners=False``, ``eval_init="random"``,
-``confidence_upsample="nearest"``; see :class:`mvg.models.patchmatchnet.PatchmatchNet.Config`) and
+``confidence_upsample="nearest"``, ``pose_inverse="general"``; see :class:`mvg.models.patchmatchnet.PatchmatchNet.Config`) and
 upstream's evaluation defaults (``eval.py``/``eval.sh``). Upstream draws its initial samples from
 the global RNG even in eval mode; mvg draws the same distribution from the model's own generator
 (:meth:`~mvg.models.patchmatchnet.PatchmatchNet.reseed` can continue any generator state, which is
@@ -58,6 +58,7 @@ UPSTREAM_OPTIONS: dict[str, Any] = {
     "neighbor_align_corners": False,
     "eval_init": "random",
     "confidence_upsample": "nearest",
+    "pose_inverse": "general",
 }
 
 _BN = r"(weight|bias|running_mean|running_var|num_batches_tracked)"
