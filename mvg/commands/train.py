@@ -9,7 +9,8 @@
     mvg train --init blended.pt --data dtu/ ...          # fine-tune from weights
 
 Settings come from, in increasing priority: the defaults, the checkpoint's config (``--resume``),
-``--config`` YAML, ``--set`` assignments, the flags. Launch with ``torchrun --nproc_per_node N -m
+``--config`` YAML, ``--set`` assignments, the flags; ``--init`` adds the network options its
+checkpoint was built with where none of these sets them. Launch with ``torchrun --nproc_per_node N -m
 mvg train ...`` for distributed data-parallel training.
 """
 
@@ -95,7 +96,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--resume", nargs="?", const=True, default=None, metavar="CKPT",
         help="continue an interrupted run (default: OUT/last.pt); its config is the base",
     )
-    start.add_argument("--init", type=Path, metavar="CKPT", help="initialise the weights from a checkpoint (fine-tuning)")
+    start.add_argument(
+        "--init", type=Path, metavar="CKPT",
+        help="initialise the weights from a checkpoint (fine-tuning); its network options carry over unless set",
+    )
 
 
 def _file_overrides(path: Path) -> dict[str, Any]:
