@@ -1,6 +1,6 @@
 //! Hand-built scenes with known answers, and round-trip properties of the camera mapping.
 
-use mvg_core::camera::{cameras_from_slices, Projector};
+use mvg_core::camera::{cameras_from_slices, round_pixel_parts, Projector};
 use mvg_core::rng::{normal, uniform};
 use mvg_core::{
     aggregate_hints, filter_hints, sample_hints, AggregateParams, CameraSlices, Dims, Exec,
@@ -466,6 +466,157 @@ fn unsupported_projected_hints_are_removed() {
         (2.0, 2.0),
         "reference hints stay"
     );
+}
+
+/// A conflict-heavy scene: every view holds the same bumpy depth map (a hint on every third
+/// pixel of a source, every sixth of the reference), the sources sit at different centres around the reference, so their projected hints
+/// crowd the same rows at depths that disagree with each other and with the reference's.
+fn disagreeing_scene() -> Scene {
+    let depth =
+        |r: usize, c: usize| (2.0 + 0.3 * (c as f64 / 5.0).sin() * (r as f64 / 4.0).cos()) as f32;
+    let poses = [
+        EYE,
+        translated([-0.1, 0.0, 0.0]),
+        translated([0.1, 0.03, 0.0]),
+        translated([0.0, -0.08, 0.05]),
+        translated([0.07, 0.07, -0.05]),
+    ];
+    let hints: Vec<(usize, usize, usize, f32)> = (0..poses.len())
+        .flat_map(|v| {
+            (0..H).flat_map(move |r| {
+                (0..W)
+                    .filter(move |&c| (r * 7 + c * 13 + v) % if v == 0 { 6 } else { 3 } == 0)
+                    .map(move |c| (v, r, c, depth(r, c)))
+            })
+        })
+        .collect();
+    Scene::new(&poses, &hints)
+}
+
+/// The sub-pixel position `(x, y)` and view of the projected hint that holds each pixel of the
+/// unfiltered map `(depth, source)` of `scene`, found again by projecting every source hint:
+/// the first (row-major) hint of the pixel's view that lands there at the pixel's depth.
+fn winner_positions(scene: &Scene, depth: &[f32], source: &[i32]) -> Vec<Option<(f64, f64)>> {
+    let cams = cameras_from_slices(&scene.intrinsics, &scene.poses, 1, scene.views).unwrap();
+    let mut found = vec![None; H * W];
+    for v in 1..scene.views {
+        let proj = Projector::new(&cams[0], &cams[v]);
+        for (i, &d) in scene.hints[v * H * W..(v + 1) * H * W].iter().enumerate() {
+            if !(d > 0.0) {
+                continue;
+            }
+            let [x, y, z] = proj.apply((i % W) as f64, (i / W) as f64, f64::from(d));
+            let (u, w) = (x / z, y / z);
+            let (Some((ui, ur)), Some((vi, vr))) = (round_pixel_parts(u), round_pixel_parts(w))
+            else {
+                continue;
+            };
+            if z > 0.0 && (0..W as i64).contains(&ui) && (0..H as i64).contains(&vi) {
+                let p = vi as usize * W + ui as usize;
+                if found[p].is_none() && source[p] == v as i32 && depth[p] == z as f32 {
+                    let (dx, dy) = ((u - ur) as f32, (w - vr) as f32);
+                    found[p] = Some((ui as f64 + f64::from(dx), vi as f64 + f64::from(dy)));
+                }
+            }
+        }
+    }
+    found
+}
+
+#[test]
+fn the_angle_test_on_conflicting_views_is_the_plain_window_scan() {
+    let scene = disagreeing_scene();
+    let (raw, source) = scene.run(Mode::Clean, None);
+    let hits = source.iter().filter(|&&s| s > 0).count();
+    let references = source.iter().filter(|&&s| s == 0).count();
+    assert!(
+        hits > 2 * references,
+        "{hits} projected, {references} reference hints"
+    );
+    let positions = winner_positions(&scene, &raw, &source);
+    let cams = cameras_from_slices(&scene.intrinsics, &scene.poses, 1, scene.views).unwrap();
+    let k = cams[0].k_inv;
+    let back = |x: f64, y: f64, d: f64, c: [f64; 3]| {
+        [
+            (k[(0, 0)] * x + k[(0, 1)] * y + k[(0, 2)]) * d - c[0],
+            (k[(1, 0)] * x + k[(1, 1)] * y + k[(1, 2)]) * d - c[1],
+            (k[(2, 0)] * x + k[(2, 1)] * y + k[(2, 2)]) * d - c[2],
+        ]
+    };
+    // The module docs' rule, pixel by pixel over the whole window.
+    let params = angle_only();
+    let r = (params.window / 2) as i64;
+    let mut want = raw.clone();
+    for p in (0..H * W).filter(|&p| source[p] > 0) {
+        let (up, vp) = ((p % W) as i64, (p / W) as i64);
+        let dp = f64::from(raw[p]);
+        let gap = params.min_depth_gap.max(params.relative_depth_gap * dp);
+        let centre = Projector::new(&cams[0], &cams[source[p] as usize]).centre;
+        let (xp, yp) = positions[p].expect("every projected hint is found again");
+        let a = back(xp, yp, dp, centre);
+        let occluded = (vp - r..=vp + r).any(|vq| {
+            (up - r..=up + r).any(|uq| {
+                if !((0..H as i64).contains(&vq) && (0..W as i64).contains(&uq)) {
+                    return false;
+                }
+                let q = vq as usize * W + uq as usize;
+                let dq = f64::from(raw[q]);
+                if !(raw[q] > 0.0 && dp - dq > gap) {
+                    return false;
+                }
+                let (xq, yq) = positions[q].unwrap_or((uq as f64, vq as f64));
+                let b = back(xq, yq, dq, centre);
+                let (du, dv) = (up - uq, vp - vq);
+                let cx = a[0] * b[2] - a[2] * b[0];
+                let ha = (a[0] * a[0] + a[2] * a[2]).sqrt();
+                let hb = (b[0] * b[0] + b[2] * b[2]).sqrt();
+                let cy = a[1] * hb - ha * b[1];
+                (du > 0 && cx < 0.0)
+                    || (du < 0 && cx > 0.0)
+                    || (dv > 0 && cy < 0.0)
+                    || (dv < 0 && cy > 0.0)
+            })
+        });
+        if occluded {
+            want[p] = 0.0;
+        }
+    }
+    let removed = raw.iter().zip(&want).filter(|(a, b)| a != b).count();
+    assert!(
+        removed * 10 > hits,
+        "{removed} of {hits} removed: not conflict-heavy"
+    );
+    for exec in [Exec::Serial, Exec::Parallel] {
+        let dims = Dims {
+            batch: 1,
+            views: scene.views,
+            height: H,
+            width: W,
+        };
+        let mut got = vec![0.0; H * W];
+        aggregate_hints(
+            &scene.hints,
+            dims,
+            CameraSlices {
+                intrinsics: &scene.intrinsics,
+                cam_from_world: &scene.poses,
+            },
+            &AggregateParams {
+                mode: Mode::Clean,
+                filter: Some(params),
+            },
+            exec,
+            Output {
+                depth: &mut got,
+                source: None,
+            },
+        )
+        .unwrap();
+        assert_eq!(got, want, "{exec:?}");
+    }
+    // The full filter removes at least what the angle test does, whatever the threads.
+    let (serial, _) = scene.run(Mode::Clean, Some(FilterParams::clean_default()));
+    assert!(serial.iter().zip(&want).all(|(&f, &a)| a > 0.0 || f == 0.0));
 }
 
 #[test]
