@@ -502,7 +502,7 @@ fn winner_positions(scene: &Scene, depth: &[f32], source: &[i32]) -> Vec<Option<
     for v in 1..scene.views {
         let proj = Projector::new(&cams[0], &cams[v]);
         for (i, &d) in scene.hints[v * H * W..(v + 1) * H * W].iter().enumerate() {
-            if !(d > 0.0) {
+            if d == 0.0 {
                 continue;
             }
             let [x, y, z] = proj.apply((i % W) as f64, (i / W) as f64, f64::from(d));
