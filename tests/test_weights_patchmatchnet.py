@@ -213,6 +213,43 @@ def test_cli_writes_a_checkpoint_that_eval_and_train_init_build(fixture, tmp_pat
     assert build_network(with_init_options(chosen, checkpoint)).config.propagate_initial
 
 
+# --- the upstream-exact options on their own ---------------------------------------------------
+
+
+def test_general_pose_inverse_is_the_rigid_one_for_rigid_poses_and_upstreams_otherwise():
+    from mvg.geometry import relative_pose
+    from mvg.models.patchmatchnet import _poses_from_reference
+    from test_models_variance import make_batch
+
+    batch = make_batch(1, height=64, width=96, num_depths=8)
+    poses = batch["cam_from_world"].double()
+    relative = _poses_from_reference(poses)
+    assert torch.equal(relative[:, 0], torch.eye(4, dtype=torch.float64).expand(1, 4, 4))
+    assert torch.allclose(relative @ poses[:, :1], poses, atol=1e-12)  # src_from_ref @ ref = src
+    # A reference rotation scaled by 1 + 1e-5 (not orthonormal): upstream's general inverse undoes it.
+    skewed = poses.clone()
+    skewed[:, 0, :3, :3] *= 1.0 + 1e-5
+    relative = _poses_from_reference(skewed)
+    assert torch.allclose(relative[:, 1:] @ skewed[:, :1], skewed[:, 1:], atol=1e-12)
+    rigid = relative_pose(skewed[:, 1], skewed[:, 0])  # what the warp does with pose_inverse="rigid"
+    assert not torch.allclose(rigid @ skewed[:, 0], skewed[:, 1], atol=1e-7)
+
+
+def test_random_eval_init_follows_the_given_generator_state():
+    from test_models_variance import build, make_batch
+
+    batch = make_batch(1, height=64, width=96, num_depths=8)
+    state = torch.Generator().manual_seed(5).get_state()
+    outputs = []
+    for eval_init in ("random", "random", "centre"):
+        model = build("patchmatchnet", eval_init=eval_init).eval()
+        model.reseed(state=state)
+        with torch.no_grad():
+            outputs.append(model(batch)["iteration_depths"]["8"][0])
+    assert torch.equal(outputs[0], outputs[1])  # the same state, the same samples
+    assert not torch.allclose(outputs[0], outputs[2])  # centres are not a random draw
+
+
 # --- errors ----------------------------------------------------------------------------------
 
 
