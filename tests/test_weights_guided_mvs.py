@@ -4,7 +4,8 @@ Each fixture ``tests/fixtures/upstream/guided_mvs_<network>.pt`` (made by ``make
 from andreaconti/multi-view-guided-multi-view-stereo at the commit it records) holds the authors'
 seeded network under the keys of their released Lightning files (``model.model.<key>``), a
 1-sample 3-view 64x96 input with a 3 % hint map, and the network's eval-mode outputs with the
-hints, without them, and under PyTorch 1.8's ``grid_sample`` default.
+hints, without them, and under the other ``grid_sample`` default (for the plane-sweep networks the
+authors' PyTorch 1.8 one, which mvg does not reproduce; see ``mvg/weights/guided_mvs.py``).
 """
 
 from __future__ import annotations
@@ -31,6 +32,15 @@ STAGES = {
     "cas_mvsnet": {"stage_2": "4", "stage_1": "2", "stage_0": "1"},
     "ucsnet": {"stage_2": "4", "stage_1": "2", "stage_0": "1"},
     "d2hc_rmvsnet": {"stage_0": "1"},
+    "patchmatchnet": {"stage_0": "1"},
+}
+#: PatchmatchNet's iterations: the authors' name -> (mvg iteration_depths key, index).
+ITERATIONS = {
+    "patchmatch_stage_3_iter0": ("8", 0),
+    "patchmatch_stage_3_iter1": ("8", 1),
+    "patchmatch_stage_2_iter0": ("4", 0),
+    "patchmatch_stage_2_iter1": ("4", 1),
+    "patchmatch_stage_1_iter0": ("2", 0),
 }
 VERIFIED = sorted(STAGES)
 
@@ -63,7 +73,11 @@ def relative_error(actual: torch.Tensor, expected: torch.Tensor) -> float:
     return float((actual - expected).abs().max() / expected.abs().max().clamp_min(1e-12))
 
 
-def run(model: torch.nn.Module, batch: dict) -> dict:
+def run(model: torch.nn.Module, batch: dict, fixture: dict) -> dict:
+    """Eval-mode outputs; PatchmatchNet's initial samples continue the RNG state the authors' run
+    started from (theirs come from the global RNG)."""
+    if model.name == "patchmatchnet":
+        model.reseed(state=fixture["rng_state"])
     with torch.no_grad():
         return model.eval()(batch)
 
@@ -73,6 +87,9 @@ def check_outputs(network: str, outputs: dict, expected: dict, rtol: float = RTO
         err = relative_error(outputs["stage_depths"][ours], expected[theirs])
         assert err < rtol, f"{network} stage {theirs} (mvg {ours}): max relative difference {err:.3g}"
     assert relative_error(outputs["depth"], expected["stage_0"]) < rtol
+    for theirs, (key, index) in ITERATIONS.items() if network == "patchmatchnet" else ():
+        err = relative_error(outputs["iteration_depths"][key][index], expected[theirs])
+        assert err < rtol, f"{network} {theirs}: max relative difference {err:.3g}"
     conf = float((outputs["confidence"] - expected["confidence"]).abs().max())
     assert conf < rtol, f"{network} confidence: max abs difference {conf:.3g}"
 
@@ -97,10 +114,10 @@ def test_guided_import_reproduces_the_authors_network(network, tmp_path):
     model = import_weights(released_checkpoint(fixture, tmp_path / "model.ckpt"), "guided_mvs", guided=True)
     assert model.name == network and model.guided
     assert model.guidance == GuidanceConfig.reference()
-    guided = run(model, mvg_batch(fixture))
+    guided = run(model, mvg_batch(fixture), fixture)
     check_outputs(network, guided, fixture["outputs"])
     # The modulation itself: what the hints change, mvg against the authors' (1 % of its size).
-    unguided = run(model, mvg_batch(fixture, hints=False))
+    unguided = run(model, mvg_batch(fixture, hints=False), fixture)
     check_outputs(network, unguided, fixture["outputs_unguided"])
     ours = guided["depth"] - unguided["depth"]
     theirs = fixture["outputs"]["stage_0"] - fixture["outputs_unguided"]["stage_0"]
@@ -108,12 +125,15 @@ def test_guided_import_reproduces_the_authors_network(network, tmp_path):
 
 
 @pytest.mark.parametrize("network", VERIFIED)
-def test_pytorch_1_8_grid_sample_default_is_not_reproduced(network):
-    """The authors ran PyTorch 1.8 (grid_sample align_corners=False under a warp normalised for
-    True); mvg's warp is the True one, so those outputs differ (documented, see the module)."""
+def test_the_other_grid_sample_default_is_not_reproduced(network):
+    """The fixture's outputs are under the grid_sample default mvg reproduces: for the plane-sweep
+    warps ``align_corners=True`` (the authors ran PyTorch 1.8's False, see mvg.weights.guided_mvs),
+    for PatchmatchNet's neighbour grids PyTorch 1.8's False; the other default moves the depth."""
     fixture = load_fixture(network)
-    outputs = run(build_imported(fixture["state_dict"], "guided_mvs", guided=True), mvg_batch(fixture))
-    assert relative_error(outputs["depth"], fixture["outputs_align_corners_false"]["stage_0"]) > 10 * RTOL
+    assert fixture["upstream"]["grid_sample_align_corners"] == (network != "patchmatchnet")
+    model = build_imported(fixture["state_dict"], "guided_mvs", guided=True)
+    outputs = run(model, mvg_batch(fixture), fixture)
+    assert relative_error(outputs["depth"], fixture["outputs_other_grid_sample"]["stage_0"]) > 10 * RTOL
 
 
 @pytest.mark.parametrize("network", VERIFIED)
@@ -150,9 +170,18 @@ def test_mvsnet_cost_convolution_is_not_negated():
     assert config["loss_stage"] == "1"
 
 
-def test_d2hc_settings_are_the_authors():
+def test_settings_that_differ_from_the_upstream_formats():
     config = fmt.model_config(load_fixture("d2hc_rmvsnet")["state_dict"])
     assert config["image_normalization"] == "none" and config["depth_head"] == "soft_argmin"
+    assert fmt.model_config(load_fixture("ucsnet")["state_dict"])["first_stage_range"] == "depth_values"
+    config = fmt.model_config(load_fixture("patchmatchnet")["state_dict"])
+    assert config["propagate_initial"] is False and config["neighbor_align_corners"] is False
+
+
+def test_patchmatchnet_first_release_lacks_the_finest_propagation_convolution():
+    state = load_fixture("patchmatchnet")["state_dict"]
+    assert "model.model.patchmatch_1.propa_conv.weight" not in state
+    assert not any(k.startswith("stages.2.prop_conv") for k in fmt.convert(state))
 
 
 @pytest.mark.parametrize("network", VERIFIED)
@@ -213,7 +242,7 @@ def test_cli_writes_a_checkpoint_mvg_loads(tmp_path, capsys):
     model, checkpoint = load_model(out)
     assert checkpoint["extra"]["imported_from"]["source"]["commit"] == fmt.SOURCE["commit"]
     assert model.guidance == GuidanceConfig.reference()
-    check_outputs("cas_mvsnet", run(model, mvg_batch(fixture)), fixture["outputs"])
+    check_outputs("cas_mvsnet", run(model, mvg_batch(fixture), fixture), fixture["outputs"])
 
 
 def test_cli_writes_nothing_on_error(tmp_path, capsys):

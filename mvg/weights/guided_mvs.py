@@ -23,8 +23,14 @@ authors' own changes are undone:
   ``[0, 1]`` images (no per-image standardisation) and regress the soft-argmin depth with MVSNet's
   confidence at train and test time (``return_depth=False``), so ``image_normalization="none"``
   and ``depth_head="soft_argmin"`` replace the D2HC format's upstream test-time settings;
-- ``patchmatchnet``: the authors' copy is PatchmatchNet's first release (the same key names as
-  :mod:`mvg.weights.patchmatchnet`'s).
+- ``patchmatchnet``: the authors' copy is PatchmatchNet's release of 2021-05-24 (FangjinhuaWang
+  65ff2b4, before its refactoring), with the key names of :mod:`mvg.weights.patchmatchnet`'s
+  release but no (unused) propagation convolution at the finest stage, and without propagating the
+  random initial samples (``propagate_initial=False``); its neighbour grids ran with PyTorch 1.8's
+  ``grid_sample(align_corners=False)``, which the PatchmatchNet format's
+  ``neighbor_align_corners=False`` reproduces. The initial samples come from the global RNG
+  upstream; an imported network draws them from its own generator
+  (:meth:`~mvg.models.patchmatchnet.PatchmatchNet.reseed` continues any state).
 
 A guided checkpoint needs ``guided=True`` (``--guided``; the keys do not tell): the modulation has
 no weights. Its guidance is :meth:`mvg.modulation.GuidanceConfig.reference` (``k = 10``,
@@ -32,9 +38,9 @@ no weights. Its guidance is :meth:`mvg.modulation.GuidanceConfig.reference` (``k
 PatchmatchNet's first iteration of each stage only, mvg's default), what the authors' code
 hard-codes in every network.
 
-The authors' models ran under PyTorch 1.8, whose ``grid_sample`` defaults to
-``align_corners=False`` while their plane-sweep warps (MVSNet, CAS-MVSNet, UCSNet, D2HC) normalise
-pixel coordinates for ``align_corners=True``; mvg's warp is the ``True`` one, so an imported
+The authors' models ran under PyTorch 1.8 (``environment.yml``), whose ``grid_sample`` defaults to
+``align_corners=False`` (their hub interface silences its warning) while their plane-sweep warps
+(MVSNet, CAS-MVSNet, UCSNet, D2HC) normalise pixel coordinates for ``align_corners=True``; mvg's warp is the ``True`` one, so an imported
 network samples the source features about half a pixel (``u W/(W-1) - 1/2`` vs ``u``) away from
 where the authors' trained one did (see ``tests/fixtures/upstream/README.md``).
 """
@@ -136,6 +142,8 @@ def matches(keys: Any) -> bool:
 
 def _upstream_layout(network: str, inner: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The network's keys as the upstream repository names them (regulariser lists re-ordered)."""
+    if network == "patchmatchnet":
+        return _patchmatchnet_layout(inner)
     pattern = _REVERSED_STAGES.get(network)
     if pattern is None:
         return dict(inner)
@@ -144,6 +152,19 @@ def _upstream_layout(network: str, inner: Mapping[str, torch.Tensor]) -> dict[st
     for key, value in inner.items():
         match = compiled.fullmatch(key)
         out[f"cost_regularization.{_NUM_STAGES - 1 - int(match[1])}.{match[2]}" if match else key] = value
+    return out
+
+
+def _patchmatchnet_layout(inner: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """PatchmatchNet's first release (the authors' copy) builds no propagation convolution for a
+    stage without propagation neighbours; the verified release builds a 1-channel one that it never
+    uses, from which :func:`mvg.weights.patchmatchnet.model_config` reads "no neighbours". That
+    convolution is added here as zeros (its conversion drops it again)."""
+    out = dict(inner)
+    for stage in (1, 2, 3):
+        key, ref = f"patchmatch_{stage}.propa_conv.weight", f"patchmatch_{stage}.eval_conv.weight"
+        if key not in out and ref in out and out[ref].dim() == 4:
+            out[key] = out[ref].new_zeros(1, *out[ref].shape[1:])
     return out
 
 
@@ -172,6 +193,9 @@ def model_config(state_dict: Mapping[str, torch.Tensor]) -> dict[str, Any]:
         config["first_stage_range"] = "depth_values"
     elif network == "d2hc_rmvsnet":
         config.update(image_normalization="none", depth_head="soft_argmin")
+    elif network == "patchmatchnet":
+        # The first release does not propagate the random initial samples (stage 1/8, iteration 1).
+        config["propagate_initial"] = False
     return config
 
 
