@@ -21,11 +21,16 @@ on the consistent scene at 512x640 aggregation + filter within 3x of the copy (i
 
     python bench/hints.py [--repeat 20] [--sizes 512x640,1200x1600]
         [--scenes consistent,disagreeing,hololens,icl-nuim] [--no-reference]
+        [--baseline OTHER_CORE.so]
+
+``--baseline`` times a second build of the core (for instance the previous commit's
+``mvg/_core*.so``, copied aside) in the same rounds, for before/after ratios under one load.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import sys
 import time
@@ -40,6 +45,7 @@ import hints_reference as ref  # noqa: E402
 
 from mvg.data import io  # noqa: E402
 from mvg.data.datasets import RGBDSequenceDataset  # noqa: E402
+import mvg.hints  # noqa: E402
 from mvg.hints import SURFACE_TEST, aggregate_hints, sample_hints  # noqa: E402
 
 B, V, DENSITY = 4, 5, 0.03
@@ -197,15 +203,33 @@ def make_scene(name: str, size: tuple[int, int] | None):
     return sequence_scene(folder)
 
 
-def run_scene(name: str, hints, k, e, repeat: int, reference: bool) -> tuple[float, float]:
+def load_core(path: str):
+    """The extension module at ``path`` (another build of ``mvg._core``)."""
+    spec = importlib.util.spec_from_file_location("baseline._core", path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"--baseline: {path} is not a Python extension module")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def run_scene(name: str, hints, k, e, repeat: int, reference: bool,
+              baseline=None) -> tuple[float, float]:
     """Prints one scene's table; returns ((agg+filter)/agg, (agg+filter)/copy), both medians of
-    per-round ratios, one thread."""
+    per-round ratios, one thread. ``baseline``: another core module timed alongside."""
     h, w = hints.shape[-2:]
     dst = np.empty_like(hints)
 
-    def core(filt, surface=True, threads=1):
-        return lambda: aggregate_hints(hints, k, e, filter=filt, num_threads=threads,
-                                       surface_test=surface)
+    def core(filt, surface=True, threads=1, module=None):
+        def run():
+            current = mvg.hints._core
+            mvg.hints._core = current if module is None else module
+            try:
+                aggregate_hints(hints, k, e, filter=filt, num_threads=threads,
+                                surface_test=surface)
+            finally:
+                mvg.hints._core = current
+        return run
 
     fns = {
         "input copy (floor)": lambda: np.copyto(dst, hints),
@@ -214,6 +238,13 @@ def run_scene(name: str, hints, k, e, repeat: int, reference: bool) -> tuple[flo
         "aggregation + filter": core("occlusion"),
         "aggregation + filter, 2 threads": core("occlusion", threads=2),
     }
+    if baseline is not None:
+        fns.update({
+            "baseline: aggregation": core(None, module=baseline),
+            "baseline: aggregation + angle test": core("occlusion", surface=False,
+                                                       module=baseline),
+            "baseline: aggregation + filter": core("occlusion", module=baseline),
+        })
     raw = (hints[:, 0] > 0).mean()
     held = (aggregate_hints(hints, k, e) > 0).mean()
     print(f"\n{name}, {w}x{h}, B={B}, V={V}, {DENSITY:.0%} hints ({raw:.1%} of the reference's "
@@ -237,6 +268,13 @@ def run_scene(name: str, hints, k, e, repeat: int, reference: bool) -> tuple[flo
         one = float(np.median(times["aggregation + filter"]))
         print(f"  numpy reference: aggregation {row[0]:.1f} ms, + filter {row[1]:.1f} ms per sample"
               f" (rust is {row[1] / one:.0f}x faster)")
+    if baseline is not None:
+        base_agg = np.array(times["baseline: aggregation"])
+        base_full = np.array(times["baseline: aggregation + filter"])
+        print(f"  baseline (aggregation + filter) / aggregation: "
+              f"{np.median(base_full / base_agg):.2f}x; this build's aggregation + filter takes "
+              f"{np.median(np.array(times['aggregation + filter']) / base_full):.2f}x the "
+              f"baseline's")
     full = np.array(times["aggregation + filter"])
     ratio = float(np.median(full / agg))
     print(f"  target (aggregation + filter) / aggregation <= 2: {ratio:.2f}x "
@@ -252,12 +290,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenes", default=",".join(SCENES))
     parser.add_argument("--no-reference", action="store_true",
                         help="skip the numpy reference (timed on the consistent scene)")
+    parser.add_argument("--baseline", metavar="SO",
+                        help="another build of mvg._core to time in the same rounds")
     args = parser.parse_args(argv)
     names = args.scenes.split(",")
     for name in names:
         if name not in SCENES:
             parser.error(f"--scenes: unknown scene {name!r}; expected some of {', '.join(SCENES)}")
     sizes = [tuple(int(x) for x in size.split("x")) for size in args.sizes.split(",")]
+    baseline = None if args.baseline is None else load_core(args.baseline)
     print(f"start: {load()}")
     results = []
     for name in names:
@@ -267,7 +308,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"\n{name}: {made}")
                 continue
             ratio, to_copy = run_scene(name, *made, repeat=args.repeat,
-                                       reference=name == "consistent" and not args.no_reference)
+                                       reference=name == "consistent" and not args.no_reference,
+                                       baseline=baseline)
             label = f"{name} {made[0].shape[-1]}x{made[0].shape[-2]}"
             results.append((label, ratio, ratio <= 2.0))
             if name == "consistent" and size == (512, 640):
