@@ -147,6 +147,7 @@ def warp_to_reference(
     depth: torch.Tensor,
     *,
     ref_size: tuple[int, int] | None = None,
+    align_corners: bool = True,
 ) -> torch.Tensor:
     """Plane-sweep warp: sample source features at the reference pixels' 3-D hypotheses.
 
@@ -161,6 +162,10 @@ def warp_to_reference(
         depth: ``[B, D, H, W]`` per-pixel hypotheses, or ``[B, D]`` fronto-parallel planes
             (then ``ref_size`` defaults to the source feature size).
         ref_size: ``(H, W)`` of the reference grid when ``depth`` is ``[B, D]``.
+        align_corners: False samples the same grid with ``grid_sample(align_corners=False)``, what
+            warps written for PyTorch <= 1.2 (normalised by ``(W - 1) / 2``) compute under a later
+            PyTorch's default: source pixel ``u`` is read at ``u W / (W - 1) - 1/2`` (the guided-MVS
+            authors' checkpoints were trained so). Only for reproducing such code.
 
     Returns:
         ``[B, C, D, H, W]`` warped features, in the dtype of ``src_features``.
@@ -193,7 +198,7 @@ def warp_to_reference(
         # align_corners=True: -1 and +1 are the centres of the first and last pixels.
         grid = torch.stack([2.0 * u / max(src_w - 1, 1) - 1.0, 2.0 * v / max(src_h - 1, 1) - 1.0], dim=-1)
         grid = grid.reshape(batch, num_depths * height, width, 2).to(src_features.dtype)
-    warped = F.grid_sample(src_features, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    warped = F.grid_sample(src_features, grid, mode="bilinear", padding_mode="zeros", align_corners=align_corners)
     return warped.reshape(batch, channels, num_depths, height, width)
 
 

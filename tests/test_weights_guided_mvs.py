@@ -4,8 +4,8 @@ Each fixture ``tests/fixtures/upstream/guided_mvs_<network>.pt`` (made by ``make
 from andreaconti/multi-view-guided-multi-view-stereo at the commit it records) holds the authors'
 seeded network under the keys of their released Lightning files (``model.model.<key>``), a
 1-sample 3-view 64x96 input with a 3 % hint map, and the network's eval-mode outputs with the
-hints, without them, and under the other ``grid_sample`` default (for the plane-sweep networks the
-authors' PyTorch 1.8 one, which mvg does not reproduce; see ``mvg/weights/guided_mvs.py``).
+hints, without them, and under PyTorch <= 1.2's ``grid_sample`` default (the fixture's outputs are
+under the authors' PyTorch 1.8 one; see ``mvg/weights/guided_mvs.py``).
 """
 
 from __future__ import annotations
@@ -124,16 +124,25 @@ def test_guided_import_reproduces_the_authors_network(network, tmp_path):
     assert relative_error(ours, theirs) < 1e-2
 
 
+#: The option that gives PyTorch <= 1.2's grid_sample default (align_corners=True) per network.
+OTHER_GRID_SAMPLE = {"patchmatchnet": {"neighbor_align_corners": True}}
+
+
 @pytest.mark.parametrize("network", VERIFIED)
-def test_the_other_grid_sample_default_is_not_reproduced(network):
-    """The fixture's outputs are under the grid_sample default mvg reproduces: for the plane-sweep
-    warps ``align_corners=True`` (the authors ran PyTorch 1.8's False, see mvg.weights.guided_mvs),
-    for PatchmatchNet's neighbour grids PyTorch 1.8's False; the other default moves the depth."""
+def test_grid_sample_default_of_the_authors_environment(network):
+    """The authors ran PyTorch 1.8: grid_sample(align_corners=False) under warps normalised for
+    True. The import reproduces that (``warp_align_corners=False``; PatchmatchNet's neighbour grids:
+    ``neighbor_align_corners=False``); the True setting reproduces PyTorch <= 1.2's outputs instead,
+    which differ."""
     fixture = load_fixture(network)
-    assert fixture["upstream"]["grid_sample_align_corners"] == (network != "patchmatchnet")
-    model = build_imported(fixture["state_dict"], "guided_mvs", guided=True)
+    assert fixture["upstream"]["grid_sample_align_corners"] is False
+    config = fmt.model_config(fixture["state_dict"])
+    other = OTHER_GRID_SAMPLE.get(network, {"warp_align_corners": True})
+    assert all(config[k] is not v for k, v in other.items())
+    model = build_imported(fixture["state_dict"], "guided_mvs", guided=True, **other)
     outputs = run(model, mvg_batch(fixture), fixture)
-    assert relative_error(outputs["depth"], fixture["outputs_other_grid_sample"]["stage_0"]) > 10 * RTOL
+    check_outputs(network, outputs, fixture["outputs_other_grid_sample"])
+    assert relative_error(outputs["depth"], fixture["outputs"]["stage_0"]) > 10 * RTOL
 
 
 @pytest.mark.parametrize("network", VERIFIED)

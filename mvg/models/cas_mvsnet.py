@@ -45,6 +45,7 @@ class CasMVSNet(CascadeMVSModel):
             feature_base_channels: FPN channels at full resolution (8; 32/16/8 per stage).
             reg_base_channels: first-level channels of each stage's 3-D U-Net (8, 8, 8).
             stage_loss_weights: smooth-L1 weights per stage (0.5, 1, 2).
+            warp_align_corners: see :func:`mvg.models.cascade.normalize_common_fields` (True).
         """
 
         num_depths: tuple[int, int, int] = (48, 32, 8)
@@ -52,6 +53,7 @@ class CasMVSNet(CascadeMVSModel):
         feature_base_channels: int = 8
         reg_base_channels: tuple[int, int, int] = (8, 8, 8)
         stage_loss_weights: tuple[float, float, float] = (0.5, 1.0, 2.0)
+        warp_align_corners: bool = True
 
         def __post_init__(self) -> None:
             object.__setattr__(self, "num_depths", stage_tuple("num_depths", self.num_depths, int))

@@ -52,7 +52,9 @@ def normalize_common_fields(config: Any) -> None:
     """Validate and normalise the fields every cascade ``Config`` shares (in ``__post_init__``).
 
     ``reg_base_channels`` and ``stage_loss_weights`` become per-stage tuples;
-    ``feature_base_channels`` must be positive.
+    ``feature_base_channels`` must be positive; ``warp_align_corners`` (False reproduces a warp
+    normalised for ``grid_sample``'s ``align_corners=True`` but run under PyTorch 1.8's ``False``,
+    the guided-MVS authors' checkpoints; :func:`mvg.geometry.warp_to_reference`) a bool.
     """
     object.__setattr__(config, "reg_base_channels", stage_tuple("reg_base_channels", config.reg_base_channels, int))
     object.__setattr__(
@@ -62,6 +64,8 @@ def normalize_common_fields(config: Any) -> None:
     )
     if config.feature_base_channels < 1:
         raise ValueError(f"feature_base_channels: expected >= 1, got {config.feature_base_channels}")
+    if not isinstance(config.warp_align_corners, bool):
+        raise ValueError(f"warp_align_corners: expected a bool, got {config.warp_align_corners!r}")
 
 
 def base_interval(depth_values: torch.Tensor) -> torch.Tensor:
@@ -164,7 +168,11 @@ class CascadeMVSModel(MVSModel):
             size = (stage_features.shape[-2], stage_features.shape[-1])
             hypotheses, interval = self.stage_hypotheses(index, previous, depth_values, size)
             volume = variance_volume(
-                stage_features, scale_intrinsics(intrinsics, 1.0 / int(key)), cam_from_world, hypotheses
+                stage_features,
+                scale_intrinsics(intrinsics, 1.0 / int(key)),
+                cam_from_world,
+                hypotheses,
+                align_corners=self.config.warp_align_corners,
             )
             volume = guide_volume(
                 volume,

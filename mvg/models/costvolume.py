@@ -30,6 +30,8 @@ def variance_volume(
     intrinsics: torch.Tensor,
     cam_from_world: torch.Tensor,
     hypotheses: torch.Tensor,
+    *,
+    align_corners: bool = True,
 ) -> torch.Tensor:
     """Variance of the views' features over plane-sweep hypotheses.
 
@@ -38,6 +40,7 @@ def variance_volume(
         intrinsics: ``[B, V, 3, 3]`` at the feature resolution.
         cam_from_world: ``[B, V, 4, 4]``.
         hypotheses: ``[B, D, h, w]`` per-pixel depths or ``[B, D]`` fronto-parallel planes.
+        align_corners: how the warp samples (:func:`mvg.geometry.warp_to_reference`).
 
     Returns:
         ``[B, C, D, h, w]``: ``mean_v(f_v^2) - mean_v(f_v)^2``. Source pixels that fall outside a
@@ -73,6 +76,7 @@ def variance_volume(
             cam_from_world[:, 0],
             hypotheses,
             ref_size=(height, width),
+            align_corners=align_corners,
         )
         if total is None or squares is None:
             total = warped + ref

@@ -244,12 +244,16 @@ class D2HCRMVSNet(MVSModel):
         depth_head: ``"soft_argmin"`` (the expected depth and MVSNet's 4-hypothesis confidence) or
             ``"winner_take_all"`` (in eval mode the most probable hypothesis and its probability,
             the authors' test-time output; in training mode the soft-argmin depth).
+        warp_align_corners: False reproduces a warp normalised for ``grid_sample``'s
+            ``align_corners=True`` but run under PyTorch 1.8's ``False`` (the guided-MVS authors'
+            checkpoints; :func:`mvg.geometry.warp_to_reference`).
         """
 
         num_depths: int | None = None
         checkpoint_slices: bool = True
         image_normalization: str = "none"
         depth_head: str = "soft_argmin"
+        warp_align_corners: bool = True
 
         def __post_init__(self) -> None:
             if self.image_normalization not in IMAGE_NORMALIZATIONS:
@@ -381,7 +385,7 @@ class D2HCRMVSNet(MVSModel):
         for i, src in enumerate(sources, start=1):
             warped = warp_to_reference(
                 src, intrinsics[:, i], cam_from_world[:, i], intrinsics[:, 0], cam_from_world[:, 0], plane,
-                ref_size=(ref.shape[-2], ref.shape[-1]),
+                ref_size=(ref.shape[-2], ref.shape[-1]), align_corners=self.config.warp_align_corners,
             )[:, :, 0]
             squared = (warped - ref) ** 2
             weighted = (1.0 + self.gate(squared)) * squared

@@ -96,6 +96,9 @@ class MVSNet(MVSModel):
                 the modulated and the unmodulated volume (guided models only; see the module).
             guided_features: with ``guided_regularizer``, build that residual's volumes from a
                 trainable copy of the feature network.
+            warp_align_corners: False reproduces a warp normalised for ``grid_sample``'s
+                ``align_corners=True`` but run under PyTorch 1.8's ``False`` (the guided-MVS
+                authors' checkpoints; :func:`mvg.geometry.warp_to_reference`).
         """
 
         num_depths: int | None = None
@@ -105,6 +108,7 @@ class MVSNet(MVSModel):
         hint_branch: int = 0
         guided_regularizer: bool = False
         guided_features: bool = False
+        warp_align_corners: bool = True
 
         def __post_init__(self) -> None:
             if self.num_depths is not None and int(self.num_depths) < 2:
@@ -169,7 +173,7 @@ class MVSNet(MVSModel):
         planes = self.hypotheses(batch, images)
         intrinsics = scale_intrinsics(batch["intrinsics"].to(planes), 1.0 / STRIDE)
         cameras = (intrinsics, batch["cam_from_world"].to(planes))
-        volume = self._volume(self.feature, images, cameras, planes)
+        volume = self._volume(self.feature, images, cameras, planes, self.config.warp_align_corners)
         hints = self.hints(batch)
         widths = {
             "interval": (planes[:, -1] - planes[:, 0]) / (planes.shape[1] - 1),
@@ -196,13 +200,17 @@ class MVSNet(MVSModel):
 
     @staticmethod
     def _volume(
-        feature: nn.Module, images: torch.Tensor, cameras: tuple[torch.Tensor, torch.Tensor], planes: torch.Tensor
+        feature: nn.Module,
+        images: torch.Tensor,
+        cameras: tuple[torch.Tensor, torch.Tensor],
+        planes: torch.Tensor,
+        align_corners: bool = True,
     ) -> torch.Tensor:
         """The ``[B, C, D, h, w]`` variance volume of ``feature``'s maps of the ``[B, V, 3, H, W]``
         images, with ``cameras`` the 1/4-resolution intrinsics and the poses."""
         b, v = images.shape[:2]
         features = feature(images.flatten(0, 1)).unflatten(0, (b, v))
-        return variance_volume(features, *cameras, planes)
+        return variance_volume(features, *cameras, planes, align_corners=align_corners)
 
     def _modulated(
         self, volume: torch.Tensor, planes: torch.Tensor, hints: torch.Tensor | None, widths: dict, *, inplace: bool
@@ -230,7 +238,7 @@ class MVSNet(MVSModel):
         if not bool(has_hints.any()):
             return None
         if self.guided_feature is not None:
-            volume = self._volume(self.guided_feature, images, cameras, planes)
+            volume = self._volume(self.guided_feature, images, cameras, planes, self.config.warp_align_corners)
         guided = self._modulated(volume, planes, hints, widths, inplace=False)
         residual = self.guided_regularizer(guided) - self.guided_regularizer(volume)
         return residual * has_hints.to(residual.dtype)[:, None, None, None]

@@ -39,10 +39,11 @@ PatchmatchNet's first iteration of each stage only, mvg's default), what the aut
 hard-codes in every network.
 
 The authors' models ran under PyTorch 1.8 (``environment.yml``), whose ``grid_sample`` defaults to
-``align_corners=False`` (their hub interface silences its warning) while their plane-sweep warps
-(MVSNet, CAS-MVSNet, UCSNet, D2HC) normalise pixel coordinates for ``align_corners=True``; mvg's warp is the ``True`` one, so an imported
-network samples the source features about half a pixel (``u W/(W-1) - 1/2`` vs ``u``) away from
-where the authors' trained one did (see ``tests/fixtures/upstream/README.md``).
+``align_corners=False`` (their hub interface silences its warning), while their plane-sweep warps
+(MVSNet, CAS-MVSNet, UCSNet, D2HC) normalise pixel coordinates for ``align_corners=True``: source
+pixel ``u`` is read at ``u W/(W-1) - 1/2``. :func:`model_config` sets ``warp_align_corners=False``,
+which reproduces that (mvg's default and the upstream formats' is the ``True`` warp; on the fixtures
+the two differ by 3 % to 52 % of the depth).
 """
 
 from __future__ import annotations
@@ -185,6 +186,8 @@ def model_config(state_dict: Mapping[str, torch.Tensor]) -> dict[str, Any]:
     authors' changes (see the module docstring)."""
     network, state = _unwrapped(state_dict)
     config = dict(_format(network).model_config(state))
+    if network != "patchmatchnet":  # PatchmatchNet's warp passes align_corners=True itself
+        config["warp_align_corners"] = False  # PyTorch 1.8's grid_sample default, see the module
     if network == "mvsnet":
         config["loss_stage"] = "1"  # the authors' mvsnet_loss: smooth L1 on the x4-upsampled depth
     elif network == "ucsnet":
