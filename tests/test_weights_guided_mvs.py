@@ -182,6 +182,7 @@ def test_mvsnet_cost_convolution_is_not_negated():
 def test_settings_that_differ_from_the_upstream_formats():
     config = fmt.model_config(load_fixture("d2hc_rmvsnet")["state_dict"])
     assert config["image_normalization"] == "none" and config["depth_head"] == "soft_argmin"
+    assert config["image_downsample"] == "bilinear"
     assert fmt.model_config(load_fixture("ucsnet")["state_dict"])["first_stage_range"] == "depth_values"
     config = fmt.model_config(load_fixture("patchmatchnet")["state_dict"])
     assert config["propagate_initial"] is False and config["neighbor_align_corners"] is False
@@ -264,3 +265,51 @@ def test_cli_writes_nothing_on_error(tmp_path, capsys):
     assert cli_main(argv) != 0
     assert "gate.out.weight" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == [ckpt]
+
+
+def test_warp_without_aligned_corners_reads_the_shifted_position():
+    """``warp_to_reference(align_corners=False)`` under an identity warp reads source column ``u``
+    at ``u W / (W - 1) - 1/2`` (rows likewise): linear in ``u`` for a ramp image."""
+    from mvg.geometry import warp_to_reference
+
+    height, width = 5, 9
+    ramp = torch.arange(width, dtype=torch.float64).expand(1, 1, height, width).clone()
+    intrinsics = torch.tensor([[[10.0, 0.0, 4.0], [0.0, 10.0, 2.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+    pose = torch.eye(4, dtype=torch.float64)[None]
+    depth = torch.tensor([[3.0]], dtype=torch.float64)
+    aligned = warp_to_reference(ramp, intrinsics, pose, intrinsics, pose, depth)[0, 0, 0]
+    shifted = warp_to_reference(ramp, intrinsics, pose, intrinsics, pose, depth, align_corners=False)[0, 0, 0]
+    u = torch.arange(width, dtype=torch.float64)
+    assert torch.allclose(aligned, u.expand(height, width), atol=1e-9)
+    inside = (u > 0) & (u < width - 1)  # the first and last rows and columns read half outside (zeros)
+    expected = u * width / (width - 1) - 0.5
+    assert torch.allclose(shifted[1:-1, inside], expected[inside].expand(height - 2, -1), atol=1e-9)
+
+
+def test_d2hc_bilinear_downsample_is_cv2_inter_linear():
+    """``image_downsample="bilinear"``: each 1/4 pixel is the mean of the 2x2 pixels at
+    ``4i+1, 4i+2`` (what cv2.resize(INTER_LINEAR) computes for a factor 4), not the box filter."""
+    from mvg.models import build_model
+
+    generator = torch.Generator().manual_seed(0)
+    images = torch.rand(1, 2, 3, 16, 16, generator=generator)
+    captured = []
+    for mode in ("bilinear", "box"):
+        model = build_model("d2hc_rmvsnet", image_downsample=mode).eval()
+        handle = model.feature.register_forward_pre_hook(lambda m, args: captured.append(args[0]))
+        batch = {
+            "images": images,
+            "intrinsics": torch.tensor([[20.0, 0, 7.5], [0, 20.0, 7.5], [0, 0, 1]]).expand(1, 2, 3, 3),
+            "cam_from_world": torch.eye(4).expand(1, 2, 4, 4).clone(),
+            "depth_values": torch.linspace(2.0, 4.0, 4)[None],
+            "depth_min": torch.tensor([2.0]),
+            "depth_max": torch.tensor([4.0]),
+        }
+        batch["cam_from_world"][0, 1, 0, 3] = 0.1
+        with torch.no_grad():
+            model(batch)
+        handle.remove()
+    centre = images.flatten(0, 1)[..., 1::4, :][..., :, 1::4] + images.flatten(0, 1)[..., 2::4, :][..., :, 2::4]
+    centre = centre + images.flatten(0, 1)[..., 1::4, :][..., :, 2::4] + images.flatten(0, 1)[..., 2::4, :][..., :, 1::4]
+    assert torch.allclose(captured[0], centre / 4, atol=1e-6)
+    assert not torch.allclose(captured[1], centre / 4, atol=1e-3)

@@ -59,6 +59,8 @@ FEATURE_CHANNELS = 32
 IMAGE_NORMALIZATIONS = ("none", "per_image")
 #: ``Config.depth_head`` values.
 DEPTH_HEADS = ("soft_argmin", "winner_take_all")
+#: ``Config.image_downsample`` values: mvg's decimation, or the guided-MVS authors' ``cv2.resize``.
+IMAGE_DOWNSAMPLES = ("box", "bilinear")
 #: Added to the standard deviation by ``standardize_images`` (the authors' loader's constant).
 STD_EPS = 1e-8
 #: The recurrent U-Net's cells: input channels, hidden channels, scale relative to the features.
@@ -244,6 +246,10 @@ class D2HCRMVSNet(MVSModel):
         depth_head: ``"soft_argmin"`` (the expected depth and MVSNet's 4-hypothesis confidence) or
             ``"winner_take_all"`` (in eval mode the most probable hypothesis and its probability,
             the authors' test-time output; in training mode the soft-argmin depth).
+        image_downsample: ``"box"`` (:func:`downsample_images`, on the lattice of the 1/4
+            intrinsics) or ``"bilinear"`` (``F.interpolate(bilinear, align_corners=False)``: the mean
+            of pixels ``4i+1``, ``4i+2`` in each direction, what the guided-MVS authors' loaders
+            compute with ``cv2.resize(INTER_LINEAR)`` before rounding to 8 bits).
         warp_align_corners: False reproduces a warp normalised for ``grid_sample``'s
             ``align_corners=True`` but run under PyTorch 1.8's ``False`` (the guided-MVS authors'
             checkpoints; :func:`mvg.geometry.warp_to_reference`).
@@ -254,8 +260,11 @@ class D2HCRMVSNet(MVSModel):
         image_normalization: str = "none"
         depth_head: str = "soft_argmin"
         warp_align_corners: bool = True
+        image_downsample: str = "box"
 
         def __post_init__(self) -> None:
+            if self.image_downsample not in IMAGE_DOWNSAMPLES:
+                raise ValueError(f"image_downsample: expected one of {list(IMAGE_DOWNSAMPLES)}, got {self.image_downsample!r}")
             if self.image_normalization not in IMAGE_NORMALIZATIONS:
                 raise ValueError(
                     f"image_normalization: expected one of {list(IMAGE_NORMALIZATIONS)}, got {self.image_normalization!r}"
@@ -286,7 +295,11 @@ class D2HCRMVSNet(MVSModel):
         intrinsics = scale_intrinsics(batch["intrinsics"].to(device=device, dtype=dtype), 1.0 / FEATURE_FACTOR)
         cam_from_world = batch["cam_from_world"].to(device=device, dtype=dtype)
 
-        small = downsample_images(images.reshape(b * v, *images.shape[2:]), FEATURE_FACTOR)
+        flat = images.reshape(b * v, *images.shape[2:])
+        if self.config.image_downsample == "bilinear":
+            small = F.interpolate(flat, size=(height // FEATURE_FACTOR, width // FEATURE_FACTOR), mode="bilinear", align_corners=False)
+        else:
+            small = downsample_images(flat, FEATURE_FACTOR)
         if self.config.image_normalization == "per_image":
             small = standardize_images(small)
         features = self.feature(small).reshape(b, v, FEATURE_CHANNELS, *small.shape[-2:])

@@ -22,7 +22,10 @@ authors' own changes are undone:
 - ``d2hc_rmvsnet`` (D2HC-RMVSNet, ``FeatNet`` + ``UNetConvLSTM``, group norm): the authors feed
   ``[0, 1]`` images (no per-image standardisation) and regress the soft-argmin depth with MVSNet's
   confidence at train and test time (``return_depth=False``), so ``image_normalization="none"``
-  and ``depth_head="soft_argmin"`` replace the D2HC format's upstream test-time settings;
+  and ``depth_head="soft_argmin"`` replace the D2HC format's upstream test-time settings; their
+  loaders bring the images to 1/4 with ``cv2.resize(INTER_LINEAR)`` (``image_downsample=
+  "bilinear"``; cv2 also rounds the result to 8 bits, which is not reproduced: at most half a grey
+  level);
 - ``patchmatchnet``: the authors' copy is PatchmatchNet's release of 2021-05-24 (FangjinhuaWang
   65ff2b4, before its refactoring), with the key names of :mod:`mvg.weights.patchmatchnet`'s
   release but no (unused) propagation convolution at the finest stage, and without propagating the
@@ -195,7 +198,7 @@ def model_config(state_dict: Mapping[str, torch.Tensor]) -> dict[str, Any]:
         # and their UCSNet spans its first to its last value (upstream's test set passes [min, max]).
         config["first_stage_range"] = "depth_values"
     elif network == "d2hc_rmvsnet":
-        config.update(image_normalization="none", depth_head="soft_argmin")
+        config.update(image_normalization="none", depth_head="soft_argmin", image_downsample="bilinear")
     elif network == "patchmatchnet":
         # The first release does not propagate the random initial samples (stage 1/8, iteration 1).
         config["propagate_initial"] = False
