@@ -174,7 +174,8 @@ def test_mvsnet_cost_convolution_is_not_negated():
     """The authors regress softmax(-cost), as mvg: their last convolution is taken as is."""
     fixture = load_fixture("mvsnet")
     converted = fmt.convert(fixture["state_dict"])
-    assert torch.equal(converted["regularizer.prob.weight"], fixture["state_dict"]["model.model.cost_regularization.prob.weight"])
+    theirs = fixture["state_dict"]["model.model.cost_regularization.prob.weight"]
+    assert torch.equal(converted["regularizer.prob.weight"], theirs)
     config = fmt.model_config(fixture["state_dict"])
     assert config["loss_stage"] == "1"
 

@@ -264,7 +264,9 @@ class D2HCRMVSNet(MVSModel):
 
         def __post_init__(self) -> None:
             if self.image_downsample not in IMAGE_DOWNSAMPLES:
-                raise ValueError(f"image_downsample: expected one of {list(IMAGE_DOWNSAMPLES)}, got {self.image_downsample!r}")
+                raise ValueError(
+                    f"image_downsample: expected one of {list(IMAGE_DOWNSAMPLES)}, got {self.image_downsample!r}"
+                )
             if self.image_normalization not in IMAGE_NORMALIZATIONS:
                 raise ValueError(
                     f"image_normalization: expected one of {list(IMAGE_NORMALIZATIONS)}, got {self.image_normalization!r}"
@@ -297,7 +299,8 @@ class D2HCRMVSNet(MVSModel):
 
         flat = images.reshape(b * v, *images.shape[2:])
         if self.config.image_downsample == "bilinear":
-            small = F.interpolate(flat, size=(height // FEATURE_FACTOR, width // FEATURE_FACTOR), mode="bilinear", align_corners=False)
+            size = (height // FEATURE_FACTOR, width // FEATURE_FACTOR)
+            small = F.interpolate(flat, size=size, mode="bilinear", align_corners=False)
         else:
             small = downsample_images(flat, FEATURE_FACTOR)
         if self.config.image_normalization == "per_image":

@@ -46,7 +46,7 @@ The authors' models ran under PyTorch 1.8 (``environment.yml``), whose ``grid_sa
 (MVSNet, CAS-MVSNet, UCSNet, D2HC) normalise pixel coordinates for ``align_corners=True``: source
 pixel ``u`` is read at ``u W/(W-1) - 1/2``. :func:`model_config` sets ``warp_align_corners=False``,
 which reproduces that (mvg's default and the upstream formats' is the ``True`` warp; on the fixtures
-the two differ by 3 % to 52 % of the depth).
+the two differ by 3 % to 54 % of the depth).
 """
 
 from __future__ import annotations
