@@ -267,7 +267,10 @@ def test_other_formats_checkpoint_is_named(fixture):
         path = FIXTURES / f"{name}.pt"
         if not path.is_file():
             continue
-        state = strip_prefixes(torch.load(path, map_location="cpu", weights_only=True)["state_dict"])
+        stored = torch.load(path, map_location="cpu", weights_only=True)
+        if "state_dict" not in stored:
+            continue  # key shapes only (the PatchmatchNet fixture; its weights are in ../shared)
+        state = strip_prefixes(stored["state_dict"])
         if not format_module(name).matches(set(state)):
             continue  # that format's own fixture layout (not this test's concern)
         assert f"look like format '{name}'" in _error(state), name
