@@ -21,6 +21,7 @@ _SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("eval", "evaluate depth maps of a checkpoint on a dataset"),
     "reconstruct": ("reconstruct", "depth for every view of a scene, fused into a coloured point cloud"),
     "fallback": ("fallback", "combine a guided and an unguided checkpoint: unguided where a sample has no hints"),
+    "blend": ("blend", "wrap a trained network with a blend head over its hints' dense prior (then train the head)"),
     "sfm": ("sfm", "turn photos (or a COLMAP model) into an mvg scene with SfM-point hints"),
     "import-weights": ("import_weights", "convert an upstream network's published checkpoint into an mvg checkpoint"),
 }

@@ -50,6 +50,12 @@ def _guidenet() -> type[MVSModel]:
     return GuideNet
 
 
+def _hint_blend() -> type[MVSModel]:
+    from mvg.models.blend import HintBlend
+
+    return HintBlend
+
+
 def _fallback() -> type[MVSModel]:
     from mvg.models.fallback import HintFallback
 
@@ -65,6 +71,7 @@ MODELS: dict[str, Callable[[], type[MVSModel]]] = {
     "d2hc_rmvsnet": _d2hc_rmvsnet,
     "guidenet": _guidenet,  # depth completion from the reference image + hints (paper Table 2)
     "fallback": _fallback,  # a guided network, an unguided one for the samples without hints
+    "hint_blend": _hint_blend,  # a network blended per pixel with its hints' dense prior
 }
 
 

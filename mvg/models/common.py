@@ -80,6 +80,24 @@ def masked_smooth_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tenso
     return F.smooth_l1_loss(pred[mask], target[mask].to(pred.dtype), beta=1.0)
 
 
+def masked_log_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean ``|log pred - log target|`` over valid pixels with ``target > 0``; 0 (with a gradient
+    path) when none is valid. A relative error whose gradient does not fade as the error shrinks.
+
+    Args:
+        pred, target: ``[B, h, w]``.
+        mask: ``[B, h, w]`` bool.
+    """
+    if pred.shape != target.shape or pred.shape != mask.shape:
+        raise ValueError(f"pred/target/mask: shapes differ: {list(pred.shape)}, {list(target.shape)}, {list(mask.shape)}")
+    target = target.to(pred)
+    mask = mask.to(pred.device).bool() & (target > 0)
+    if not bool(mask.any()):
+        return pred.sum() * 0.0
+    tiny = torch.finfo(pred.dtype).tiny  # a depth of 0 reached by rounding: finite, not -inf
+    return (pred[mask].clamp_min(tiny).log() - target[mask].log()).abs().mean()
+
+
 def stage_loss(
     stage_depths: Mapping[str, torch.Tensor],
     stages: Mapping[str, Mapping[str, torch.Tensor]],
@@ -112,6 +130,7 @@ def stage_loss(
 
 
 __all__ = [
+    "masked_log_l1",
     "masked_smooth_l1",
     "photometric_confidence",
     "soft_argmin",

@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from mvg.models.base import MVSModel, check_batch
+from mvg.models.base import MVSModel, check_batch, wrapper_run_config
 from mvg.modulation import GuidanceConfig
 
 
@@ -171,17 +171,9 @@ def fallback_from_checkpoints(guided: str | Path, unguided: str | Path) -> tuple
 def fallback_run_config(
     guided_run: Mapping[str, Any] | None, model: HintFallback, out: str | Path
 ) -> dict[str, Any] | None:
-    """The training config (:func:`mvg.config.to_dict` form) of ``model``: the guided network's run
-    (``guided_run``; its data describe the hints) with the model replaced by the fallback, every
-    weight but the guided network's frozen, and ``out`` as the run folder (not the guided run's, so
-    training from it never overwrites that run's checkpoints)."""
-    if guided_run is None:
-        return None
-    run = {k: dict(v) if isinstance(v, Mapping) else v for k, v in guided_run.items()}
-    spec = model.config_dict()
-    run["model"] = {**run.get("model", {}), "name": spec["name"], "options": spec["config"]}
-    run["train"] = {**run.get("train", {}), "freeze": ["unguided_net"], "out": str(out)}
-    return run
+    """The training config of ``model`` (:func:`mvg.models.base.wrapper_run_config`): the guided
+    network's run with the fallback as the model and every weight but the guided network's frozen."""
+    return wrapper_run_config(guided_run, model, out, freeze=["unguided_net"])
 
 
 __all__ = ["HintFallback", "fallback_from_checkpoints", "fallback_run_config", "merge_samples", "select_samples"]

@@ -67,7 +67,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mvg.models.base import MVSModel, check_batch
-from mvg.models.common import stage_loss
+from mvg.models.common import masked_log_l1, stage_loss
 from mvg.models.layers import ConvBnReLU
 from mvg.modulation import GuidanceConfig
 
@@ -524,13 +524,7 @@ class GuideNet(MVSModel):
         if self.config.depth_loss == "smooth_l1":
             return stage_loss(outputs["stage_depths"], batch["stages"], {"1": 1.0})
         depth = outputs["stage_depths"]["1"]
-        target = batch["stages"]["1"]["depth"].to(depth)
-        mask = batch["stages"]["1"]["mask"].to(depth.device).bool() & (target > 0)
-        if bool(mask.any()):
-            tiny = torch.finfo(depth.dtype).tiny  # a depth_min of 0 reached by rounding: finite, not -inf
-            loss = (depth[mask].clamp_min(tiny).log() - target[mask].log()).abs().mean()
-        else:
-            loss = depth.sum() * 0.0
+        loss = masked_log_l1(depth, batch["stages"]["1"]["depth"], batch["stages"]["1"]["mask"])
         value = float(loss.detach())
         return loss, {"loss_stage1": value, "loss": value}
 

@@ -1,0 +1,35 @@
+"""``mvg blend``: a trained network wrapped with a fresh blend head over its hints' dense prior
+(see :mod:`mvg.models.blend`), ready to train the head.
+
+::
+
+    mvg blend --network runs/pm-fmvg/last.pt --out blend0.pt
+    mvg train --model hint_blend --init blend0.pt --guidance fmvg --data ... --set "train.freeze=[network]"
+
+The result holds weights only; its training config is the network's run with the blend as the
+model, the network frozen and ``OUT`` without its suffix as the run folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments of ``mvg blend``."""
+    parser.add_argument("--network", type=Path, required=True, help="checkpoint of a trained MVS network")
+    parser.add_argument("--out", type=Path, required=True, help="checkpoint to write (atomically)")
+    parser.add_argument("--width", type=int, default=16, help="channels of the blend head")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Write the blend checkpoint; print where it is."""
+    from mvg.checkpoint import save_checkpoint
+    from mvg.models.blend import blend_from_checkpoint, blend_run_config
+
+    model, ckpt = blend_from_checkpoint(args.network, width=args.width)
+    config = blend_run_config(ckpt.get("config"), model, args.out.with_suffix(""))
+    path = save_checkpoint(args.out, model, config=config, extra={"blend_of": str(args.network)})
+    print(f"checkpoint: {path} ({model.network.name} blended with its hints' prior; head untrained)")
+    return 0

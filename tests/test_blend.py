@@ -1,0 +1,131 @@
+"""The hint blend (mvg.models.blend): a trained network blended per pixel with its hints' prior.
+
+Known answers: without hints every output is the network's own, to the bit (alone or in a mixed
+batch); the untrained head is the fixed blend ``exp(w log prior + (1 - w) log mvs)`` with
+``w = sigmoid(blend_bias)``; on a plane the prior is exact, so a head that takes the prior gives the
+plane; training with the network frozen changes the head only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from mvg.checkpoint import load_checkpoint, load_model, save_checkpoint
+from mvg.cli import main
+from mvg.config import from_dict, to_dict
+from mvg.models import build_model, model_from_config
+from mvg.models.blend import HintBlend, hint_density
+from mvg.models.fallback import select_samples
+from mvg.models.guidenet import hint_prior
+from test_models_variance import build, make_batch, with_hints
+from test_train import TINY_OPTIONS, make_tiny_scene, tiny_config
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+OPTIONS = {"feature_base_channels": 4, "reg_base_channels": 4}
+
+
+def _blend(network: torch.nn.Module, **options) -> HintBlend:
+    model = model_from_config({"name": "hint_blend", "guided": True, "config": {"network": network.config_dict(), **options}})
+    model.network.load_state_dict(network.state_dict())
+    return model.eval()
+
+
+def test_without_hints_it_is_the_network_to_the_bit() -> None:
+    batch = make_batch(3, height=32, width=48, num_depths=16, hint_density=0.08)
+    hints = batch["hints"].clone()
+    hints[1] = 0.0
+    batch = with_hints(batch, hints)
+    net = build("mvsnet", seed=0, guided=True, **OPTIONS).eval()
+    model = _blend(net)
+    with torch.no_grad():
+        got = model(batch)
+        alone = net(select_samples(batch, torch.tensor([1]), 3))
+        assert torch.equal(got["depth"][1], alone["depth"][0])
+        assert torch.equal(got["confidence"][1], alone["confidence"][0])
+        empty = with_hints(batch, torch.zeros_like(hints))
+        assert torch.equal(model(empty)["depth"], net(empty)["depth"])
+        no_key = {k: v for k, v in batch.items() if k != "hints"}
+        assert torch.equal(model(no_key)["depth"], net(no_key)["depth"])
+    assert model.guidance == net.guidance
+
+
+def test_the_untrained_head_is_the_fixed_log_blend() -> None:
+    batch = make_batch(2, height=32, width=48, num_depths=16, hint_density=0.08)
+    net = build("mvsnet", seed=0, guided=True, **OPTIONS).eval()
+    model = _blend(net, blend_bias=1.5)
+    with torch.no_grad():
+        got = model(batch)
+        mvs = net(batch)["depth"]
+    prior = hint_prior(batch["hints"])[0][:, 0]
+    w = 1.0 / (1.0 + math.exp(-1.5))
+    expected = torch.exp(w * prior.log() + (1 - w) * mvs.log())
+    torch.testing.assert_close(got["depth"], expected, rtol=1e-5, atol=0)
+    torch.testing.assert_close(got["blend"], torch.full_like(mvs, w))
+    torch.testing.assert_close(got["prior"], prior)
+
+
+def test_a_head_that_takes_the_prior_gives_the_plane() -> None:
+    """On a fronto-parallel plane the prior is exact; a head biased to w = 1 returns the plane."""
+    batch = make_batch(1, height=32, width=48, num_depths=16, hint_density=0.0)
+    hints = torch.zeros(1, 1, 32, 48)
+    hints[0, 0, ::4, ::4] = 3.25
+    batch = with_hints(batch, hints)
+    model = _blend(build("mvsnet", seed=0, guided=True, **OPTIONS).eval(), blend_bias=30.0)
+    with torch.no_grad():
+        depth = model(batch)["depth"]
+    torch.testing.assert_close(depth, torch.full_like(depth, 3.25), rtol=1e-6, atol=0)
+
+
+def test_hint_density_counts_hints_in_windows() -> None:
+    valid = torch.zeros(1, 1, 31, 31, dtype=torch.bool)
+    valid[0, 0, 15, 15] = True
+    density = hint_density(valid, (15,))
+    # The centre window holds 1 of 225 pixels; a corner window (8x8 of it inside) holds none.
+    assert float(density[0, 0, 15, 15]) == pytest.approx(math.log1p(1000 / 225))
+    assert float(density[0, 0, 0, 0]) == 0.0
+
+
+def test_config_errors_name_the_argument() -> None:
+    with pytest.raises(ValueError, match="network: expected a model spec"):
+        build_model("hint_blend", guided=True)
+    fallback_like = {"name": "fallback", "guided": True, "config": {}}
+    with pytest.raises(ValueError, match="expected an MVS network"):
+        HintBlend.Config(network=fallback_like)
+    spec = build_model("mvsnet", guided=True, **OPTIONS).config_dict()
+    with pytest.raises(ValueError, match="residual_scale"):
+        HintBlend.Config(network=spec, residual_scale=-1.0)
+    with pytest.raises(ValueError, match="is a guided model"):
+        HintBlend(HintBlend.Config(network=spec), guided=False)
+
+
+def test_cli_wraps_a_checkpoint_and_training_changes_the_head_only(tmp_path: Path, capsys) -> None:
+    from mvg.train import train
+
+    scene = make_tiny_scene(tmp_path / "scene")
+    net = build("mvsnet", seed=0, guided=True, **TINY_OPTIONS)
+    source = save_checkpoint(tmp_path / "net.pt", net, config=to_dict(tiny_config(scene, tmp_path / "run")))
+    out = tmp_path / "blend.pt"
+    assert main(["blend", "--network", str(source), "--out", str(out), "--width", "4"]) == 0
+    assert "head untrained" in capsys.readouterr().out
+    model, ckpt = load_model(out)
+    assert isinstance(model, HintBlend) and ckpt["config"]["train"]["freeze"] == ["network"]
+    loaded = load_checkpoint(source)["state_dict"]
+    assert all(torch.equal(model.network.state_dict()[k], v) for k, v in loaded.items())
+    assert main(["blend", "--network", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x.pt")]) == 2
+    assert not (tmp_path / "x.pt").exists()
+
+    config = from_dict(ckpt["config"])
+    config = dataclasses.replace(config, train=dataclasses.replace(config.train, iters=2))
+    result = train(config, init=out)
+    tuned = load_checkpoint(result.checkpoint)["state_dict"]
+    before = load_checkpoint(out)["state_dict"]
+    network_keys = [k for k in before if k.startswith("network.")]
+    head_keys = [k for k in before if k.startswith("head.") and before[k].is_floating_point()]
+    assert network_keys and all(torch.equal(tuned[k], before[k]) for k in network_keys)
+    assert any(not torch.equal(tuned[k], before[k]) for k in head_keys)
