@@ -784,8 +784,10 @@ impl Clean<'_, '_> {
                 minima.advance(v, self.map);
             }
             for hit in winners {
-                if self.occluded(hit, &minima)
-                    || surface.is_some_and(|s| self.off_surface(hit, &s, &refs))
+                // The surface test first: it removes more hints than the angle test, and costs
+                // less on the hints it removes (the outcome is their OR either way).
+                if surface.is_some_and(|s| self.off_surface(hit, &s, &refs))
+                    || self.occluded(hit, &minima)
                 {
                     removed.push(hit.pixel(w) as u32);
                 }
