@@ -13,17 +13,26 @@ import pytest
 import torch
 
 from mvg.checkpoint import load_model, restore_model
-from mvg.cli import main as cli_main
-from mvg.errors import CheckpointError
 from mvg.models import build_model
 from mvg.models.common import upsample_map
 from mvg.models.costvolume import regress_depth
-from mvg.weights import FORMATS, build_imported, format_module, import_weights
+from mvg.weights import build_imported, format_module, import_weights
 from mvg.weights import mvsnet_pytorch as fmt
 from mvg.weights.common import strip_prefixes
+from weights_cases import (
+    assert_cli_writes_nothing,
+    assert_missing_key_named,
+    assert_other_formats_name,
+    assert_unknown_keys_named,
+    assert_wrong_shape_named,
+    cli_import,
+    import_error,
+    installed_formats,
+)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
+FORMAT = "mvsnet_pytorch"
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "upstream" / "mvsnet_pytorch.pt"
 RTOL = 1e-4
 
@@ -122,8 +131,7 @@ def test_guided_import_without_hints_is_upstream(fixture):
 def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
     ckpt = upstream_checkpoint(fixture, tmp_path / "model_000014.ckpt")
     out = tmp_path / "imported.pt"
-    argv = ["import-weights", "--format", "mvsnet_pytorch", "--ckpt", str(ckpt), "--out", str(out)]
-    assert cli_main(argv) == 0
+    assert cli_import(FORMAT, ckpt, out) == 0
     assert "mvsnet" in capsys.readouterr().out
     model, checkpoint = load_model(out)
     assert checkpoint["extra"]["imported_from"]["source"]["commit"] == fmt.SOURCE["commit"]
@@ -137,31 +145,19 @@ def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
         check_outputs(guided, fixture)
 
 
-def _error(state: dict, format: str = "mvsnet_pytorch") -> str:
-    with pytest.raises(CheckpointError) as info:
-        build_imported(state, format)
-    return str(info.value)
-
-
 def test_missing_key_is_named(fixture):
     state = strip_prefixes(fixture["state_dict"])
-    del state["cost_regularization.conv4.bn.running_var"]
-    message = _error(state)
-    assert "missing" in message and "regularizer.down2.1.1.running_var" in message
+    assert_missing_key_named(state, FORMAT, "cost_regularization.conv4.bn.running_var", "regularizer.down2.1.1.running_var")
 
 
 def test_unknown_key_is_named(fixture):
     state = strip_prefixes(fixture["state_dict"])
-    state["cost_regularization.conv12.conv.weight"] = torch.zeros(8, 8, 3, 3, 3)
-    message = _error(state)
-    assert "unknown keys" in message and "cost_regularization.conv12.conv.weight" in message
+    assert_unknown_keys_named(state, FORMAT, {"cost_regularization.conv12.conv.weight": torch.zeros(8, 8, 3, 3, 3)})
 
 
 def test_wrong_shape_is_named(fixture):
     state = strip_prefixes(fixture["state_dict"])
-    state["feature.conv5.conv.weight"] = torch.zeros(32, 16, 3, 3)
-    message = _error(state)
-    assert "wrong shapes" in message and "feature.layers.5.0.weight" in message and "[32, 16, 3, 3]" in message
+    assert_wrong_shape_named(state, FORMAT, "feature.conv5.conv.weight", (32, 16, 3, 3), "feature.layers.5.0.weight")
 
 
 def test_refine_checkpoint_is_refused_with_the_reason(fixture):
@@ -170,7 +166,7 @@ def test_refine_checkpoint_is_refused_with_the_reason(fixture):
     state = strip_prefixes(fixture["state_dict"])
     state.update({k: torch.zeros(shape) for k, shape in fixture["refine"]["shapes"].items()})
     assert fmt.matches(state)
-    message = _error(state)
+    message = import_error(state, FORMAT)
     assert "refine_network.conv1.bn.bias" in message and "refine=True" in message
 
 
@@ -178,40 +174,19 @@ def test_cli_writes_nothing_on_error(fixture, tmp_path, capsys):
     state = dict(fixture["state_dict"])
     del state["module.feature.conv0.bn.weight"]
     ckpt = upstream_checkpoint(fixture, tmp_path / "broken.ckpt", state)
-    out = tmp_path / "imported.pt"
-    argv = ["import-weights", "--format", "mvsnet_pytorch", "--ckpt", str(ckpt), "--out", str(out)]
-    assert cli_main(argv) != 0
-    assert "feature.layers.0.1.weight" in capsys.readouterr().err
-    assert list(tmp_path.iterdir()) == [ckpt]
+    assert_cli_writes_nothing(capsys, FORMAT, ckpt, "feature.layers.0.1.weight")
 
 
 def test_not_this_format_is_refused(fixture):
     """Keys of another network (a cascade's) are not taken for MVSNet_pytorch's."""
     state = {f"stage1.{k}": v for k, v in strip_prefixes(fixture["state_dict"]).items()}
     assert not fmt.matches(state)
-    assert "not a 'mvsnet_pytorch' checkpoint" in _error(state)
-
-
-def _other_formats() -> list[str]:
-    found = []
-    for name in FORMATS:
-        if name == "mvsnet_pytorch":
-            continue
-        try:
-            format_module(name)
-        except ModuleNotFoundError:
-            continue
-        found.append(name)
-    return found
+    assert "not a 'mvsnet_pytorch' checkpoint" in import_error(state, FORMAT)
 
 
 def test_other_format_names_this_one(fixture):
     """An MVSNet_pytorch checkpoint imported as another format names 'mvsnet_pytorch'."""
-    others = _other_formats()
-    if not others:
-        pytest.skip("no other format module is installed to try")
     state = strip_prefixes(fixture["state_dict"])
-    for name in others:
-        if format_module(name).matches(set(state)):
-            continue  # a format that shares these key names (none should)
-        assert "look like format 'mvsnet_pytorch'" in _error(state, name), name
+    # Formats that share these key names (none should) are not asked.
+    others = [name for name in installed_formats(FORMAT) if not format_module(name).matches(set(state))]
+    assert_other_formats_name(state, FORMAT, others)

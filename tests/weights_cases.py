@@ -1,0 +1,107 @@
+"""The error cases every ``mvg import-weights`` format is tested on, for the tests/test_weights_*.py.
+
+Each format's test file calls these with its own fixture state, the key it breaks and the mvg or
+upstream name the message must carry; what is specific to a format (its refusals, its regexes on
+the whole message) stays in its file.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from mvg.cli import main as cli_main
+from mvg.errors import CheckpointError
+from mvg.weights import FORMATS, build_imported, format_module
+
+
+def import_error(state: Mapping[str, torch.Tensor], format: str, **options: Any) -> str:
+    """The message of the :class:`CheckpointError` that importing ``state`` as ``format`` raises."""
+    with pytest.raises(CheckpointError) as info:
+        build_imported(state, format, **options)
+    return str(info.value)
+
+
+def assert_missing_key_named(
+    state: Mapping[str, torch.Tensor], format: str, deleted: str, named: str, **options: Any
+) -> None:
+    """Without upstream key ``deleted`` the message says "missing" and names ``named``."""
+    broken = dict(state)
+    del broken[deleted]
+    message = import_error(broken, format, **options)
+    assert "missing" in message and named in message
+
+
+def assert_unknown_keys_named(
+    state: Mapping[str, torch.Tensor], format: str, added: Mapping[str, torch.Tensor], **options: Any
+) -> None:
+    """With the upstream keys ``added`` the message says "unknown keys" and names every one."""
+    message = import_error({**state, **added}, format, **options)
+    assert "unknown keys" in message
+    assert all(key in message for key in added), message
+
+
+def assert_wrong_shape_named(
+    state: Mapping[str, torch.Tensor],
+    format: str,
+    key: str,
+    shape: tuple[int, ...],
+    named: str | None,
+    **options: Any,
+) -> None:
+    """With upstream ``key`` zeros of ``shape``, the message says "wrong shapes", names ``named``
+    (the mvg key; None: not checked) and the shape."""
+    message = import_error({**state, key: torch.zeros(shape)}, format, **options)
+    assert "wrong shapes" in message and (named is None or named in message) and str(list(shape)) in message
+
+
+def cli_import(format: str, ckpt: Path, out: Path, *flags: str) -> int:
+    """``mvg import-weights --format FORMAT [FLAGS] --ckpt CKPT --out OUT``'s exit status."""
+    return cli_main(["import-weights", "--format", format, *flags, "--ckpt", str(ckpt), "--out", str(out)])
+
+
+def assert_cli_writes_nothing(capsys: Any, format: str, ckpt: Path, named: str, *flags: str) -> None:
+    """The CLI fails on ``ckpt``, names ``named`` on stderr and leaves ``ckpt`` alone in its folder."""
+    out = ckpt.parent / "imported.pt"
+    assert cli_import(format, ckpt, out, *flags) != 0
+    assert named in capsys.readouterr().err
+    assert not out.exists()
+    assert list(ckpt.parent.iterdir()) == [ckpt]
+
+
+def installed_formats(exclude: str | None = None) -> list[str]:
+    """The formats of :data:`mvg.weights.FORMATS` whose module imports, less ``exclude``."""
+    found = []
+    for name in FORMATS:
+        if name == exclude:
+            continue
+        try:
+            format_module(name)
+        except ModuleNotFoundError:
+            continue
+        found.append(name)
+    return found
+
+
+def assert_other_formats_name(state: Mapping[str, torch.Tensor], this: str, others: list[str]) -> None:
+    """``state`` (a ``this`` checkpoint) imported as each of ``others`` names ``this``."""
+    if not others:
+        pytest.skip("no other format module is installed to try")
+    for name in others:
+        assert f"look like format {this!r}" in import_error(state, name), name
+
+
+__all__ = [
+    "assert_cli_writes_nothing",
+    "assert_missing_key_named",
+    "assert_other_formats_name",
+    "assert_unknown_keys_named",
+    "assert_wrong_shape_named",
+    "cli_import",
+    "import_error",
+    "installed_formats",
+]
