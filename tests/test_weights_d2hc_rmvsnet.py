@@ -16,16 +16,25 @@ import pytest
 import torch
 
 from mvg.checkpoint import load_model
-from mvg.cli import main as cli_main
-from mvg.errors import CheckpointError
 from mvg.models import build_model
 from mvg.models.common import photometric_confidence, upsample_map
 from mvg.models.d2hc_rmvsnet import downsample_images, standardize_images, winner_take_all
-from mvg.weights import FORMATS, build_imported, format_module, import_weights
+from mvg.weights import build_imported, format_module, import_weights
 from mvg.weights import d2hc_rmvsnet as fmt
+from weights_cases import (
+    assert_cli_writes_nothing,
+    assert_missing_key_named,
+    assert_other_formats_name,
+    assert_unknown_keys_named,
+    assert_wrong_shape_named,
+    cli_import,
+    import_error,
+    installed_formats,
+)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
+FORMAT = "d2hc_rmvsnet"
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "upstream"
 FIXTURE = FIXTURES / "d2hc_rmvsnet.pt"
 RTOL = 1e-4
@@ -173,8 +182,7 @@ def test_guided_import_without_hints_is_upstream(fixture):
 def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
     ckpt = upstream_checkpoint(fixture, tmp_path / "model_000004.ckpt")
     out = tmp_path / "imported.pt"
-    argv = ["import-weights", "--format", "d2hc_rmvsnet", "--ckpt", str(ckpt), "--out", str(out)]
-    assert cli_main(argv) == 0
+    assert cli_import(FORMAT, ckpt, out) == 0
     assert "d2hc_rmvsnet" in capsys.readouterr().out
     model, checkpoint = load_model(out)
     assert checkpoint["extra"]["imported_from"]["source"]["commit"] == fmt.SOURCE["commit"]
@@ -182,39 +190,25 @@ def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
     check_winner_take_all(model, fixture)
 
 
-def _error(state: dict, format: str = "d2hc_rmvsnet") -> str:
-    with pytest.raises(CheckpointError) as info:
-        build_imported(state, format)
-    return str(info.value)
-
-
 def test_missing_key_is_named(fixture):
-    state = dict(fixture["state_dict"])
-    del state["gatenet.1.stem.2.weight"]
-    message = _error(state)
-    assert "missing" in message and "gate.residual.1.1.weight" in message
+    assert_missing_key_named(fixture["state_dict"], FORMAT, "gatenet.1.stem.2.weight", "gate.residual.1.1.weight")
 
 
 def test_unknown_key_is_named(fixture):
     """A sixth ConvLSTM cell (upstream's UNetPPConvLSTMV3 regulariser) fits nothing."""
-    state = dict(fixture["state_dict"])
-    state["cost_regularization.cell_list.5.conv.weight"] = torch.zeros(32, 56, 3, 3)
-    message = _error(state)
-    assert "unknown keys" in message and "cost_regularization.cell_list.5.conv.weight" in message
+    added = {"cost_regularization.cell_list.5.conv.weight": torch.zeros(32, 56, 3, 3)}
+    assert_unknown_keys_named(fixture["state_dict"], FORMAT, added)
 
 
 def test_wrong_shape_is_named(fixture):
-    state = dict(fixture["state_dict"])
-    state["feature.conv.weight"] = torch.zeros(32, 64, 3, 3)
-    message = _error(state)
-    assert "wrong shapes" in message and "feature.out.weight" in message and "[32, 64, 3, 3]" in message
+    assert_wrong_shape_named(fixture["state_dict"], FORMAT, "feature.conv.weight", (32, 64, 3, 3), "feature.out.weight")
 
 
 def test_batch_norm_variant_is_refused_with_the_reason(fixture):
     state = dict(fixture["state_dict"])
     state["feature.conv0_0.1.running_mean"] = torch.zeros(16)
     state["feature.conv0_0.1.running_var"] = torch.ones(16)
-    message = _error(state)
+    message = import_error(state, FORMAT)
     assert "feature.conv0_0.1.running_mean" in message and "gn=False" in message
 
 
@@ -222,40 +216,21 @@ def test_cli_writes_nothing_on_error(fixture, tmp_path, capsys):
     state = dict(fixture["state_dict"])
     del state["cost_regularization.conv_0.bias"]
     ckpt = upstream_checkpoint(fixture, tmp_path / "broken.ckpt", state)
-    out = tmp_path / "imported.pt"
-    argv = ["import-weights", "--format", "d2hc_rmvsnet", "--ckpt", str(ckpt), "--out", str(out)]
-    assert cli_main(argv) != 0
-    assert "regularizer.cost.bias" in capsys.readouterr().err
-    assert list(tmp_path.iterdir()) == [ckpt]
+    assert_cli_writes_nothing(capsys, FORMAT, ckpt, "regularizer.cost.bias")
 
 
 def test_not_this_format_is_refused(fixture):
     """Keys of a network without the gate and ConvLSTM cells are not taken for D2HC-RMVSNet's."""
     state = {k: v for k, v in fixture["state_dict"].items() if not k.startswith("gatenet.")}
     assert not fmt.matches(state)
-    assert "not a 'd2hc_rmvsnet' checkpoint" in _error(state)
-
-
-def _other_formats() -> list[str]:
-    found = []
-    for name in FORMATS:
-        if name == "d2hc_rmvsnet":
-            continue
-        try:
-            format_module(name)
-        except ModuleNotFoundError:
-            continue
-        found.append(name)
-    return found
+    assert "not a 'd2hc_rmvsnet' checkpoint" in import_error(state, FORMAT)
 
 
 def test_other_format_names_this_one(fixture):
     """A D2HC-RMVSNet checkpoint imported as another format names 'd2hc_rmvsnet'."""
-    others = [name for name in _other_formats() if not format_module(name).matches(set(fixture["state_dict"]))]
-    if not others:
-        pytest.skip("no other format module is installed to try")
-    for name in others:
-        assert "look like format 'd2hc_rmvsnet'" in _error(dict(fixture["state_dict"]), name), name
+    state = dict(fixture["state_dict"])
+    others = [name for name in installed_formats(FORMAT) if not format_module(name).matches(set(state))]
+    assert_other_formats_name(state, FORMAT, others)
 
 
 def test_other_formats_checkpoint_is_named(fixture):
@@ -263,7 +238,7 @@ def test_other_formats_checkpoint_is_named(fixture):
     from mvg.weights.common import strip_prefixes
 
     tried = 0
-    for name in _other_formats():
+    for name in installed_formats(FORMAT):
         path = FIXTURES / f"{name}.pt"
         if not path.is_file():
             continue
@@ -273,7 +248,7 @@ def test_other_formats_checkpoint_is_named(fixture):
         state = strip_prefixes(stored["state_dict"])
         if not format_module(name).matches(set(state)):
             continue  # that format's own fixture layout (not this test's concern)
-        assert f"look like format '{name}'" in _error(state), name
+        assert f"look like format '{name}'" in import_error(state, FORMAT), name
         tried += 1
     if not tried:
         pytest.skip("no other format's fixture and module are present")

@@ -17,16 +17,25 @@ import pytest
 import torch
 
 from mvg.checkpoint import load_model
-from mvg.cli import main as cli_main
-from mvg.errors import CheckpointError
 from mvg.models import build_model
 from mvg.models.cascade import StageOutput
 from mvg.models.costvolume import regress_depth
-from mvg.weights import FORMATS, build_imported, format_module, import_weights
+from mvg.weights import build_imported, format_module, import_weights
 from mvg.weights import ucsnet as fmt
+from weights_cases import (
+    assert_cli_writes_nothing,
+    assert_missing_key_named,
+    assert_other_formats_name,
+    assert_unknown_keys_named,
+    assert_wrong_shape_named,
+    cli_import,
+    import_error,
+    installed_formats,
+)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
+FORMAT = "ucsnet"
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "upstream" / "ucsnet.pt"
 #: Upstream stage names -> mvg stage keys (both coarse to fine).
 STAGES = {"stage1": "4", "stage2": "2", "stage3": "1"}
@@ -170,7 +179,7 @@ def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
     loads with its config, and at the fixture's hypotheses it reproduces upstream."""
     ckpt = upstream_checkpoint(fixture, tmp_path / "model_000007.ckpt")
     out = tmp_path / "imported.pt"
-    assert cli_main(["import-weights", "--format", "ucsnet", "--ckpt", str(ckpt), "--out", str(out)]) == 0
+    assert cli_import(FORMAT, ckpt, out) == 0
     assert "ucsnet" in capsys.readouterr().out
     model, checkpoint = load_model(out)
     assert checkpoint["extra"]["imported_from"]["source"]["commit"] == fmt.SOURCE["commit"]
@@ -180,50 +189,35 @@ def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
     check_outputs(rebuilt, fixture)
 
 
-def _error(state: dict[str, torch.Tensor], format: str = "ucsnet") -> str:
-    with pytest.raises(CheckpointError) as info:
-        build_imported(state, format)
-    return str(info.value)
-
-
 def test_missing_key_is_named(fixture):
-    state = dict(fixture["state_dict"])
-    del state["cost_regularization.1.conv3.bn.running_var"]
-    message = _error(state)
-    assert "missing" in message and "regularizers.1.down2.0.1.running_var" in message
+    state = fixture["state_dict"]
+    assert_missing_key_named(state, FORMAT, "cost_regularization.1.conv3.bn.running_var", "regularizers.1.down2.0.1.running_var")
 
 
 def test_missing_width_key_is_named(fixture):
     state = dict(fixture["state_dict"])
     del state["cost_regularization.2.conv0.conv.weight"]
-    message = _error(state)
+    message = import_error(state, FORMAT)
     assert "missing key" in message and "cost_regularization.2.conv0.conv.weight" in message
 
 
 def test_unknown_key_is_named(fixture):
-    state = dict(fixture["state_dict"])
-    state["cost_regularization.0.deconv10.conv.weight"] = torch.zeros(2, 2, 3, 3, 3)
-    state["refine_network.conv1.weight"] = torch.zeros(4, 4, 3, 3)
-    message = _error(state)
-    assert "unknown keys" in message
-    assert "cost_regularization.0.deconv10.conv.weight" in message and "refine_network.conv1.weight" in message
+    added = {
+        "cost_regularization.0.deconv10.conv.weight": torch.zeros(2, 2, 3, 3, 3),
+        "refine_network.conv1.weight": torch.zeros(4, 4, 3, 3),
+    }
+    assert_unknown_keys_named(fixture["state_dict"], FORMAT, added)
 
 
 def test_wrong_shape_is_named(fixture):
-    state = dict(fixture["state_dict"])
-    state["feature_extraction.out2.weight"] = torch.zeros(8, 6, 1, 1)
-    message = _error(state)
-    assert "wrong shapes" in message and "feature.out2.weight" in message and "[8, 6, 1, 1]" in message
+    assert_wrong_shape_named(fixture["state_dict"], FORMAT, "feature_extraction.out2.weight", (8, 6, 1, 1), "feature.out2.weight")
 
 
 def test_cli_writes_nothing_on_error(fixture, tmp_path, capsys):
     state = dict(fixture["state_dict"])
     del state["feature_extraction.deconv2.conv.bn.weight"]
     ckpt = upstream_checkpoint(fixture, tmp_path / "broken.ckpt", state)
-    out = tmp_path / "imported.pt"
-    assert cli_main(["import-weights", "--format", "ucsnet", "--ckpt", str(ckpt), "--out", str(out)]) != 0
-    assert "feature.up1.fuse.1.weight" in capsys.readouterr().err
-    assert list(tmp_path.iterdir()) == [ckpt]
+    assert_cli_writes_nothing(capsys, FORMAT, ckpt, "feature.up1.fuse.1.weight")
 
 
 def test_other_networks_keys_are_refused():
@@ -236,29 +230,14 @@ def test_other_networks_keys_are_refused():
     mvsnet = {"feature.conv0.conv.weight": torch.zeros(1), "cost_regularization.conv0.conv.weight": torch.zeros(1)}
     for state in (cas, mvsnet):
         assert not fmt.matches(set(state))
-        assert "not a 'ucsnet' checkpoint" in _error(state)
-
-
-def _other_formats() -> list[str]:
-    found = []
-    for name in FORMATS:
-        if name == "ucsnet":
-            continue
-        try:
-            format_module(name)
-        except ModuleNotFoundError:
-            continue
-        found.append(name)
-    return found
+        assert "not a 'ucsnet' checkpoint" in import_error(state, FORMAT)
 
 
 def test_other_format_names_this_one(fixture):
     """A UCSNet checkpoint imported as another format names 'ucsnet'."""
-    others = [name for name in _other_formats() if not format_module(name).matches(set(fixture["state_dict"]))]
-    if not others:
-        pytest.skip("no other format module is installed to try")
-    for name in others:
-        assert "look like format 'ucsnet'" in _error(dict(fixture["state_dict"]), name), name
+    state = dict(fixture["state_dict"])
+    others = [name for name in installed_formats(FORMAT) if not format_module(name).matches(set(state))]
+    assert_other_formats_name(state, FORMAT, others)
 
 
 def test_bad_options_name_the_field():
