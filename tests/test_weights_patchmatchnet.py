@@ -15,10 +15,20 @@ import pytest
 import torch
 
 from conftest import SHARED_DATA
-from mvg.errors import CheckpointError
-from mvg.weights import FORMATS, build_imported, format_module, import_weights
+from mvg.weights import build_imported, format_module, import_weights
 from mvg.weights import patchmatchnet as fmt
+from weights_cases import (
+    assert_cli_writes_nothing,
+    assert_missing_key_named,
+    assert_other_formats_name,
+    assert_unknown_keys_named,
+    assert_wrong_shape_named,
+    cli_import,
+    import_error,
+    installed_formats,
+)
 
+FORMAT = "patchmatchnet"
 FIXTURE = Path(__file__).parent / "fixtures" / "upstream" / "patchmatchnet.pt"
 #: ../shared/upstream/patchmatchnet (moves with MVG_SHARED_DATA, which names ../shared/data).
 UPSTREAM = SHARED_DATA.parent / "upstream" / "patchmatchnet"
@@ -58,12 +68,6 @@ def upstream_file(path: Path, state: dict[str, torch.Tensor]) -> Path:
     """What upstream's train.py saves: a DataParallel state dict under "model"."""
     torch.save({"epoch": 7, "model": {f"module.{k}": v for k, v in state.items()}, "optimizer": {}}, path)
     return path
-
-
-def _error(state: dict, format: str = "patchmatchnet") -> str:
-    with pytest.raises(CheckpointError) as info:
-        build_imported(state, format)
-    return str(info.value)
 
 
 # --- against upstream's own outputs -------------------------------------------------------------
@@ -187,13 +191,12 @@ def test_cli_writes_a_checkpoint_that_eval_and_train_init_build(fixture, tmp_pat
     import dataclasses
 
     from mvg.checkpoint import load_checkpoint, load_model, restore_model
-    from mvg.cli import main as cli_main
     from mvg.config import DataConfig, ExperimentConfig, ModelConfig
     from mvg.train import build_network, with_init_options
 
     state = synthetic_state(fixture)
     ckpt, out = upstream_file(tmp_path / "params.ckpt", state), tmp_path / "pmn.pt"
-    assert cli_main(["import-weights", "--format", "patchmatchnet", "--ckpt", str(ckpt), "--out", str(out)]) == 0
+    assert cli_import(FORMAT, ckpt, out) == 0
     assert "patchmatchnet" in capsys.readouterr().out
     model, checkpoint = load_model(out)  # what `mvg eval --ckpt` does
     assert checkpoint["optimizer"] is None and checkpoint["extra"]["imported_from"]["source"] == fmt.SOURCE
@@ -254,42 +257,30 @@ def test_random_eval_init_follows_the_given_generator_state():
 
 
 def test_missing_key_is_named(fixture):
-    state = synthetic_state(fixture)
-    del state["patchmatch_2.feature_weight_net.conv1.bn.running_var"]
-    message = _error(state)
-    assert "missing" in message and "stages.1.feature_weight_net.body.1.1.running_var" in message
+    deleted, named = "patchmatch_2.feature_weight_net.conv1.bn.running_var", "stages.1.feature_weight_net.body.1.1.running_var"
+    assert_missing_key_named(synthetic_state(fixture), FORMAT, deleted, named)
 
 
 def test_missing_shape_source_key_is_named(fixture):
     state = synthetic_state(fixture)
     del state["patchmatch_2.propa_conv.weight"]
-    assert "missing key 'patchmatch_2.propa_conv.weight'" in _error(state)
+    assert "missing key 'patchmatch_2.propa_conv.weight'" in import_error(state, FORMAT)
 
 
 def test_unknown_key_is_named(fixture):
-    state = synthetic_state(fixture)
-    state["patchmatch_3.evaluation.extra_net.weight"] = torch.zeros(1)
-    message = _error(state)
-    assert "unknown keys" in message and "patchmatch_3.evaluation.extra_net.weight" in message
+    assert_unknown_keys_named(synthetic_state(fixture), FORMAT, {"patchmatch_3.evaluation.extra_net.weight": torch.zeros(1)})
 
 
 def test_wrong_shape_is_named(fixture):
     state = synthetic_state(fixture)
-    state["feature.conv6.conv.weight"] = torch.zeros(32, 32, 5, 5)
-    message = _error(state)
-    assert "wrong shapes" in message and "feature.level4.1.0.weight" in message and "[32, 32, 5, 5]" in message
+    assert_wrong_shape_named(state, FORMAT, "feature.conv6.conv.weight", (32, 32, 5, 5), "feature.level4.1.0.weight")
 
 
 def test_cli_writes_nothing_on_error(fixture, tmp_path, capsys):
-    from mvg.cli import main as cli_main
-
     state = synthetic_state(fixture)
     del state["upsample_net.bn.weight"]
     ckpt = upstream_file(tmp_path / "broken.ckpt", state)
-    out = tmp_path / "imported.pt"
-    assert cli_main(["import-weights", "--format", "patchmatchnet", "--ckpt", str(ckpt), "--out", str(out)]) != 0
-    assert "refinement.depth_convs.2.1.weight" in capsys.readouterr().err
-    assert list(tmp_path.iterdir()) == [ckpt]
+    assert_cli_writes_nothing(capsys, FORMAT, ckpt, "refinement.depth_convs.2.1.weight")
 
 
 def test_not_a_patchmatchnet_state_dict_is_refused(fixture):
@@ -297,33 +288,20 @@ def test_not_a_patchmatchnet_state_dict_is_refused(fixture):
 
     own = build_model("patchmatchnet").state_dict()  # mvg's own key names are not upstream's
     assert not fmt.matches(set(own))
-    assert "not a 'patchmatchnet' checkpoint" in _error(own)
+    assert "not a 'patchmatchnet' checkpoint" in import_error(own, FORMAT)
     # An MVSNet_pytorch (xy-guo) state dict: its keys, not PatchmatchNet's.
     mvsnet_keys = ("feature.conv0.conv.weight", "feature.feature.weight", "cost_regularization.conv0.conv.weight")
     mvsnet = {k: torch.zeros(1) for k in (*mvsnet_keys, "cost_regularization.conv11.0.weight", "cost_regularization.prob.weight")}
-    message = _error(mvsnet)
+    message = import_error(mvsnet, FORMAT)
     assert "not a 'patchmatchnet' checkpoint" in message
-    if "mvsnet_pytorch" in _installed_formats():
+    if "mvsnet_pytorch" in installed_formats():
         assert "look like format 'mvsnet_pytorch'" in message
-
-
-def _installed_formats() -> list[str]:
-    found = []
-    for name in FORMATS:
-        try:
-            format_module(name)
-        except ModuleNotFoundError:
-            continue
-        found.append(name)
-    return found
 
 
 def test_other_format_names_this_one(fixture):
     """A PatchmatchNet checkpoint imported as another format names 'patchmatchnet'."""
-    others = [name for name in _installed_formats() if name != "patchmatchnet"]
-    if not others:
-        pytest.skip("no other format module is installed to try")
+    others = installed_formats(FORMAT)
     state = synthetic_state(fixture)
     for name in others:
         assert not format_module(name).matches(set(state)), name
-        assert "look like format 'patchmatchnet'" in _error(state, name), name
+    assert_other_formats_name(state, FORMAT, others)
