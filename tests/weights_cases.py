@@ -7,7 +7,7 @@ the whole message) stays in its file.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -37,12 +37,17 @@ def assert_missing_key_named(
 
 
 def assert_unknown_keys_named(
-    state: Mapping[str, torch.Tensor], format: str, added: Mapping[str, torch.Tensor], **options: Any
+    state: Mapping[str, torch.Tensor],
+    format: str,
+    added: Mapping[str, torch.Tensor],
+    named: Iterable[str] | None = None,
+    **options: Any,
 ) -> None:
-    """With the upstream keys ``added`` the message says "unknown keys" and names every one."""
+    """With the upstream keys ``added`` the message says "unknown keys" and names each of ``named``
+    (default: the ``added`` keys)."""
     message = import_error({**state, **added}, format, **options)
     assert "unknown keys" in message
-    assert all(key in message for key in added), message
+    assert all(key in message for key in (added if named is None else named)), message
 
 
 def assert_wrong_shape_named(
