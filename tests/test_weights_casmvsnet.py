@@ -18,7 +18,7 @@ from mvg.geometry import scale_intrinsics
 from mvg.models.cascade import STAGE_KEYS, base_interval
 from mvg.weights import FORMATS, build_imported, detect_formats, format_module, import_weights
 from mvg.weights import casmvsnet as fmt
-from weights_cases import assert_cli_writes_nothing, cli_import
+import weights_cases as cases
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -115,7 +115,7 @@ def test_cli_writes_a_checkpoint_that_mvg_loads(fixture, tmp_path):
     state = {f"module.{key}": value for key, value in fixture["state_dict"].items()}
     out = tmp_path / "imported.pt"
     ckpt = upstream_file(tmp_path, state)
-    assert cli_import("casmvsnet", ckpt, out) == 0
+    assert cases.cli_import("casmvsnet", ckpt, out) == 0
     model, checkpoint = load_model(out)
     assert checkpoint["extra"]["imported_from"]["format"] == "casmvsnet"
     assert_matches_upstream(run(model, fixture["inputs"]), fixture["outputs"])
@@ -179,7 +179,7 @@ def test_casmvsnet_checkpoint_given_as_another_format_names_casmvsnet(fixture, o
 def test_cli_writes_nothing_on_error(fixture, tmp_path, capsys):
     state = dict(fixture["state_dict"])
     del state["feature.inner2.bias"]
-    assert_cli_writes_nothing(capsys, "casmvsnet", upstream_file(tmp_path, state), "feature.inner2.bias")
+    cases.assert_cli_writes_nothing(capsys, "casmvsnet", upstream_file(tmp_path, state), "feature.inner2.bias")
 
 
 def test_guided_import_without_hints_is_upstream(fixture):

@@ -21,16 +21,7 @@ from mvg.models.common import photometric_confidence, upsample_map
 from mvg.models.d2hc_rmvsnet import downsample_images, standardize_images, winner_take_all
 from mvg.weights import build_imported, format_module, import_weights
 from mvg.weights import d2hc_rmvsnet as fmt
-from weights_cases import (
-    assert_cli_writes_nothing,
-    assert_missing_key_named,
-    assert_other_formats_name,
-    assert_unknown_keys_named,
-    assert_wrong_shape_named,
-    cli_import,
-    import_error,
-    installed_formats,
-)
+import weights_cases as cases
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -182,7 +173,7 @@ def test_guided_import_without_hints_is_upstream(fixture):
 def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
     ckpt = upstream_checkpoint(fixture, tmp_path / "model_000004.ckpt")
     out = tmp_path / "imported.pt"
-    assert cli_import(FORMAT, ckpt, out) == 0
+    assert cases.cli_import(FORMAT, ckpt, out) == 0
     assert "d2hc_rmvsnet" in capsys.readouterr().out
     model, checkpoint = load_model(out)
     assert checkpoint["extra"]["imported_from"]["source"]["commit"] == fmt.SOURCE["commit"]
@@ -191,24 +182,25 @@ def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
 
 
 def test_missing_key_is_named(fixture):
-    assert_missing_key_named(fixture["state_dict"], FORMAT, "gatenet.1.stem.2.weight", "gate.residual.1.1.weight")
+    cases.assert_missing_key_named(fixture["state_dict"], FORMAT, "gatenet.1.stem.2.weight", "gate.residual.1.1.weight")
 
 
 def test_unknown_key_is_named(fixture):
     """A sixth ConvLSTM cell (upstream's UNetPPConvLSTMV3 regulariser) fits nothing."""
     added = {"cost_regularization.cell_list.5.conv.weight": torch.zeros(32, 56, 3, 3)}
-    assert_unknown_keys_named(fixture["state_dict"], FORMAT, added)
+    cases.assert_unknown_keys_named(fixture["state_dict"], FORMAT, added)
 
 
 def test_wrong_shape_is_named(fixture):
-    assert_wrong_shape_named(fixture["state_dict"], FORMAT, "feature.conv.weight", (32, 64, 3, 3), "feature.out.weight")
+    state = fixture["state_dict"]
+    cases.assert_wrong_shape_named(state, FORMAT, "feature.conv.weight", (32, 64, 3, 3), "feature.out.weight")
 
 
 def test_batch_norm_variant_is_refused_with_the_reason(fixture):
     state = dict(fixture["state_dict"])
     state["feature.conv0_0.1.running_mean"] = torch.zeros(16)
     state["feature.conv0_0.1.running_var"] = torch.ones(16)
-    message = import_error(state, FORMAT)
+    message = cases.import_error(state, FORMAT)
     assert "feature.conv0_0.1.running_mean" in message and "gn=False" in message
 
 
@@ -216,21 +208,21 @@ def test_cli_writes_nothing_on_error(fixture, tmp_path, capsys):
     state = dict(fixture["state_dict"])
     del state["cost_regularization.conv_0.bias"]
     ckpt = upstream_checkpoint(fixture, tmp_path / "broken.ckpt", state)
-    assert_cli_writes_nothing(capsys, FORMAT, ckpt, "regularizer.cost.bias")
+    cases.assert_cli_writes_nothing(capsys, FORMAT, ckpt, "regularizer.cost.bias")
 
 
 def test_not_this_format_is_refused(fixture):
     """Keys of a network without the gate and ConvLSTM cells are not taken for D2HC-RMVSNet's."""
     state = {k: v for k, v in fixture["state_dict"].items() if not k.startswith("gatenet.")}
     assert not fmt.matches(state)
-    assert "not a 'd2hc_rmvsnet' checkpoint" in import_error(state, FORMAT)
+    assert "not a 'd2hc_rmvsnet' checkpoint" in cases.import_error(state, FORMAT)
 
 
 def test_other_format_names_this_one(fixture):
     """A D2HC-RMVSNet checkpoint imported as another format names 'd2hc_rmvsnet'."""
     state = dict(fixture["state_dict"])
-    others = [name for name in installed_formats(FORMAT) if not format_module(name).matches(set(state))]
-    assert_other_formats_name(state, FORMAT, others)
+    others = [name for name in cases.installed_formats(FORMAT) if not format_module(name).matches(set(state))]
+    cases.assert_other_formats_name(state, FORMAT, others)
 
 
 def test_other_formats_checkpoint_is_named(fixture):
@@ -238,7 +230,7 @@ def test_other_formats_checkpoint_is_named(fixture):
     from mvg.weights.common import strip_prefixes
 
     tried = 0
-    for name in installed_formats(FORMAT):
+    for name in cases.installed_formats(FORMAT):
         path = FIXTURES / f"{name}.pt"
         if not path.is_file():
             continue
@@ -248,7 +240,7 @@ def test_other_formats_checkpoint_is_named(fixture):
         state = strip_prefixes(stored["state_dict"])
         if not format_module(name).matches(set(state)):
             continue  # that format's own fixture layout (not this test's concern)
-        assert f"look like format '{name}'" in import_error(state, FORMAT), name
+        assert f"look like format '{name}'" in cases.import_error(state, FORMAT), name
         tried += 1
     if not tried:
         pytest.skip("no other format's fixture and module are present")

@@ -20,14 +20,7 @@ from mvg.errors import CheckpointError
 from mvg.modulation import GuidanceConfig
 from mvg.weights import build_imported, detect_formats, import_weights
 from mvg.weights import guided_mvs as fmt
-from weights_cases import (
-    assert_cli_writes_nothing,
-    assert_missing_key_named,
-    assert_unknown_keys_named,
-    assert_wrong_shape_named,
-    cli_import,
-    import_error,
-)
+import weights_cases as cases
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -221,31 +214,31 @@ def test_another_format_given_as_guided_mvs_names_it():
 def test_missing_key_is_named():
     state = load_fixture("ucsnet")["state_dict"]
     deleted = "model.model.cost_regularization.1.conv0.bn.running_var"
-    assert_missing_key_named(state, FORMAT, deleted, "regularizers.1.conv0.1.running_var", guided=True)
+    cases.assert_missing_key_named(state, FORMAT, deleted, "regularizers.1.conv0.1.running_var", guided=True)
 
 
 def test_unknown_key_is_named():
     state = load_fixture("mvsnet")["state_dict"]
     added = {"model.model.cost_regularization.conv12.conv.weight": torch.zeros(8, 8, 3, 3, 3)}
-    assert_unknown_keys_named(state, FORMAT, added, ["cost_regularization.conv12.conv.weight"], guided=True)
+    cases.assert_unknown_keys_named(state, FORMAT, added, ["cost_regularization.conv12.conv.weight"], guided=True)
 
 
 def test_wrong_shape_is_named():
     state = load_fixture("cas_mvsnet")["state_dict"]
-    assert_wrong_shape_named(state, FORMAT, "model.model.feature.out1.weight", (32, 16, 1, 1), None, guided=True)
+    cases.assert_wrong_shape_named(state, FORMAT, "model.model.feature.out1.weight", (32, 16, 1, 1), None, guided=True)
 
 
 def test_several_wrappers_deep_is_refused():
     state = {f"model.{k}": v for k, v in load_fixture("d2hc_rmvsnet")["state_dict"].items()}
     assert not fmt.matches(set(state))
-    assert "not a 'guided_mvs' checkpoint" in import_error(state, FORMAT, guided=True)
+    assert "not a 'guided_mvs' checkpoint" in cases.import_error(state, FORMAT, guided=True)
 
 
 def test_cli_writes_a_checkpoint_mvg_loads(tmp_path, capsys):
     fixture = load_fixture("cas_mvsnet")
     ckpt = released_checkpoint(fixture, tmp_path / "model.ckpt")
     out = tmp_path / "imported.pt"
-    assert cli_import(FORMAT, ckpt, out, "--guided") == 0
+    assert cases.cli_import(FORMAT, ckpt, out, "--guided") == 0
     assert "cas_mvsnet, guided" in capsys.readouterr().out
     model, checkpoint = load_model(out)
     assert checkpoint["extra"]["imported_from"]["source"]["commit"] == fmt.SOURCE["commit"]
@@ -258,7 +251,7 @@ def test_cli_writes_nothing_on_error(tmp_path, capsys):
     state = dict(fixture["state_dict"])
     del state["model.model.gatenet.2.weight"]
     ckpt = released_checkpoint(fixture, tmp_path / "broken.ckpt", state)
-    assert_cli_writes_nothing(capsys, FORMAT, ckpt, "gate.out.weight", "--guided")
+    cases.assert_cli_writes_nothing(capsys, FORMAT, ckpt, "gate.out.weight", "--guided")
 
 
 def test_warp_without_aligned_corners_reads_the_shifted_position():

@@ -19,16 +19,7 @@ from mvg.models.costvolume import regress_depth
 from mvg.weights import build_imported, format_module, import_weights
 from mvg.weights import mvsnet_pytorch as fmt
 from mvg.weights.common import strip_prefixes
-from weights_cases import (
-    assert_cli_writes_nothing,
-    assert_missing_key_named,
-    assert_other_formats_name,
-    assert_unknown_keys_named,
-    assert_wrong_shape_named,
-    cli_import,
-    import_error,
-    installed_formats,
-)
+import weights_cases as cases
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -131,7 +122,7 @@ def test_guided_import_without_hints_is_upstream(fixture):
 def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
     ckpt = upstream_checkpoint(fixture, tmp_path / "model_000014.ckpt")
     out = tmp_path / "imported.pt"
-    assert cli_import(FORMAT, ckpt, out) == 0
+    assert cases.cli_import(FORMAT, ckpt, out) == 0
     assert "mvsnet" in capsys.readouterr().out
     model, checkpoint = load_model(out)
     assert checkpoint["extra"]["imported_from"]["source"]["commit"] == fmt.SOURCE["commit"]
@@ -147,17 +138,18 @@ def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
 
 def test_missing_key_is_named(fixture):
     state = strip_prefixes(fixture["state_dict"])
-    assert_missing_key_named(state, FORMAT, "cost_regularization.conv4.bn.running_var", "regularizer.down2.1.1.running_var")
+    deleted, named = "cost_regularization.conv4.bn.running_var", "regularizer.down2.1.1.running_var"
+    cases.assert_missing_key_named(state, FORMAT, deleted, named)
 
 
 def test_unknown_key_is_named(fixture):
     state = strip_prefixes(fixture["state_dict"])
-    assert_unknown_keys_named(state, FORMAT, {"cost_regularization.conv12.conv.weight": torch.zeros(8, 8, 3, 3, 3)})
+    cases.assert_unknown_keys_named(state, FORMAT, {"cost_regularization.conv12.conv.weight": torch.zeros(8, 8, 3, 3, 3)})
 
 
 def test_wrong_shape_is_named(fixture):
     state = strip_prefixes(fixture["state_dict"])
-    assert_wrong_shape_named(state, FORMAT, "feature.conv5.conv.weight", (32, 16, 3, 3), "feature.layers.5.0.weight")
+    cases.assert_wrong_shape_named(state, FORMAT, "feature.conv5.conv.weight", (32, 16, 3, 3), "feature.layers.5.0.weight")
 
 
 def test_refine_checkpoint_is_refused_with_the_reason(fixture):
@@ -166,7 +158,7 @@ def test_refine_checkpoint_is_refused_with_the_reason(fixture):
     state = strip_prefixes(fixture["state_dict"])
     state.update({k: torch.zeros(shape) for k, shape in fixture["refine"]["shapes"].items()})
     assert fmt.matches(state)
-    message = import_error(state, FORMAT)
+    message = cases.import_error(state, FORMAT)
     assert "refine_network.conv1.bn.bias" in message and "refine=True" in message
 
 
@@ -174,19 +166,19 @@ def test_cli_writes_nothing_on_error(fixture, tmp_path, capsys):
     state = dict(fixture["state_dict"])
     del state["module.feature.conv0.bn.weight"]
     ckpt = upstream_checkpoint(fixture, tmp_path / "broken.ckpt", state)
-    assert_cli_writes_nothing(capsys, FORMAT, ckpt, "feature.layers.0.1.weight")
+    cases.assert_cli_writes_nothing(capsys, FORMAT, ckpt, "feature.layers.0.1.weight")
 
 
 def test_not_this_format_is_refused(fixture):
     """Keys of another network (a cascade's) are not taken for MVSNet_pytorch's."""
     state = {f"stage1.{k}": v for k, v in strip_prefixes(fixture["state_dict"]).items()}
     assert not fmt.matches(state)
-    assert "not a 'mvsnet_pytorch' checkpoint" in import_error(state, FORMAT)
+    assert "not a 'mvsnet_pytorch' checkpoint" in cases.import_error(state, FORMAT)
 
 
 def test_other_format_names_this_one(fixture):
     """An MVSNet_pytorch checkpoint imported as another format names 'mvsnet_pytorch'."""
     state = strip_prefixes(fixture["state_dict"])
     # Formats that share these key names (none should) are not asked.
-    others = [name for name in installed_formats(FORMAT) if not format_module(name).matches(set(state))]
-    assert_other_formats_name(state, FORMAT, others)
+    others = [name for name in cases.installed_formats(FORMAT) if not format_module(name).matches(set(state))]
+    cases.assert_other_formats_name(state, FORMAT, others)

@@ -17,16 +17,7 @@ import torch
 from conftest import SHARED_DATA
 from mvg.weights import build_imported, format_module, import_weights
 from mvg.weights import patchmatchnet as fmt
-from weights_cases import (
-    assert_cli_writes_nothing,
-    assert_missing_key_named,
-    assert_other_formats_name,
-    assert_unknown_keys_named,
-    assert_wrong_shape_named,
-    cli_import,
-    import_error,
-    installed_formats,
-)
+import weights_cases as cases
 
 FORMAT = "patchmatchnet"
 FIXTURE = Path(__file__).parent / "fixtures" / "upstream" / "patchmatchnet.pt"
@@ -196,7 +187,7 @@ def test_cli_writes_a_checkpoint_that_eval_and_train_init_build(fixture, tmp_pat
 
     state = synthetic_state(fixture)
     ckpt, out = upstream_file(tmp_path / "params.ckpt", state), tmp_path / "pmn.pt"
-    assert cli_import(FORMAT, ckpt, out) == 0
+    assert cases.cli_import(FORMAT, ckpt, out) == 0
     assert "patchmatchnet" in capsys.readouterr().out
     model, checkpoint = load_model(out)  # what `mvg eval --ckpt` does
     assert checkpoint["optimizer"] is None and checkpoint["extra"]["imported_from"]["source"] == fmt.SOURCE
@@ -257,30 +248,32 @@ def test_random_eval_init_follows_the_given_generator_state():
 
 
 def test_missing_key_is_named(fixture):
-    deleted, named = "patchmatch_2.feature_weight_net.conv1.bn.running_var", "stages.1.feature_weight_net.body.1.1.running_var"
-    assert_missing_key_named(synthetic_state(fixture), FORMAT, deleted, named)
+    deleted = "patchmatch_2.feature_weight_net.conv1.bn.running_var"
+    named = "stages.1.feature_weight_net.body.1.1.running_var"
+    cases.assert_missing_key_named(synthetic_state(fixture), FORMAT, deleted, named)
 
 
 def test_missing_shape_source_key_is_named(fixture):
     state = synthetic_state(fixture)
     del state["patchmatch_2.propa_conv.weight"]
-    assert "missing key 'patchmatch_2.propa_conv.weight'" in import_error(state, FORMAT)
+    assert "missing key 'patchmatch_2.propa_conv.weight'" in cases.import_error(state, FORMAT)
 
 
 def test_unknown_key_is_named(fixture):
-    assert_unknown_keys_named(synthetic_state(fixture), FORMAT, {"patchmatch_3.evaluation.extra_net.weight": torch.zeros(1)})
+    added = {"patchmatch_3.evaluation.extra_net.weight": torch.zeros(1)}
+    cases.assert_unknown_keys_named(synthetic_state(fixture), FORMAT, added)
 
 
 def test_wrong_shape_is_named(fixture):
     state = synthetic_state(fixture)
-    assert_wrong_shape_named(state, FORMAT, "feature.conv6.conv.weight", (32, 32, 5, 5), "feature.level4.1.0.weight")
+    cases.assert_wrong_shape_named(state, FORMAT, "feature.conv6.conv.weight", (32, 32, 5, 5), "feature.level4.1.0.weight")
 
 
 def test_cli_writes_nothing_on_error(fixture, tmp_path, capsys):
     state = synthetic_state(fixture)
     del state["upsample_net.bn.weight"]
     ckpt = upstream_file(tmp_path / "broken.ckpt", state)
-    assert_cli_writes_nothing(capsys, FORMAT, ckpt, "refinement.depth_convs.2.1.weight")
+    cases.assert_cli_writes_nothing(capsys, FORMAT, ckpt, "refinement.depth_convs.2.1.weight")
 
 
 def test_not_a_patchmatchnet_state_dict_is_refused(fixture):
@@ -288,20 +281,20 @@ def test_not_a_patchmatchnet_state_dict_is_refused(fixture):
 
     own = build_model("patchmatchnet").state_dict()  # mvg's own key names are not upstream's
     assert not fmt.matches(set(own))
-    assert "not a 'patchmatchnet' checkpoint" in import_error(own, FORMAT)
+    assert "not a 'patchmatchnet' checkpoint" in cases.import_error(own, FORMAT)
     # An MVSNet_pytorch (xy-guo) state dict: its keys, not PatchmatchNet's.
     mvsnet_keys = ("feature.conv0.conv.weight", "feature.feature.weight", "cost_regularization.conv0.conv.weight")
     mvsnet = {k: torch.zeros(1) for k in (*mvsnet_keys, "cost_regularization.conv11.0.weight", "cost_regularization.prob.weight")}
-    message = import_error(mvsnet, FORMAT)
+    message = cases.import_error(mvsnet, FORMAT)
     assert "not a 'patchmatchnet' checkpoint" in message
-    if "mvsnet_pytorch" in installed_formats():
+    if "mvsnet_pytorch" in cases.installed_formats():
         assert "look like format 'mvsnet_pytorch'" in message
 
 
 def test_other_format_names_this_one(fixture):
     """A PatchmatchNet checkpoint imported as another format names 'patchmatchnet'."""
-    others = installed_formats(FORMAT)
+    others = cases.installed_formats(FORMAT)
     state = synthetic_state(fixture)
     for name in others:
         assert not format_module(name).matches(set(state)), name
-    assert_other_formats_name(state, FORMAT, others)
+    cases.assert_other_formats_name(state, FORMAT, others)

@@ -22,16 +22,7 @@ from mvg.models.cascade import StageOutput
 from mvg.models.costvolume import regress_depth
 from mvg.weights import build_imported, format_module, import_weights
 from mvg.weights import ucsnet as fmt
-from weights_cases import (
-    assert_cli_writes_nothing,
-    assert_missing_key_named,
-    assert_other_formats_name,
-    assert_unknown_keys_named,
-    assert_wrong_shape_named,
-    cli_import,
-    import_error,
-    installed_formats,
-)
+import weights_cases as cases
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -179,7 +170,7 @@ def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
     loads with its config, and at the fixture's hypotheses it reproduces upstream."""
     ckpt = upstream_checkpoint(fixture, tmp_path / "model_000007.ckpt")
     out = tmp_path / "imported.pt"
-    assert cli_import(FORMAT, ckpt, out) == 0
+    assert cases.cli_import(FORMAT, ckpt, out) == 0
     assert "ucsnet" in capsys.readouterr().out
     model, checkpoint = load_model(out)
     assert checkpoint["extra"]["imported_from"]["source"]["commit"] == fmt.SOURCE["commit"]
@@ -190,14 +181,14 @@ def test_cli_writes_a_checkpoint_mvg_loads(fixture, tmp_path, capsys):
 
 
 def test_missing_key_is_named(fixture):
-    state = fixture["state_dict"]
-    assert_missing_key_named(state, FORMAT, "cost_regularization.1.conv3.bn.running_var", "regularizers.1.down2.0.1.running_var")
+    deleted, named = "cost_regularization.1.conv3.bn.running_var", "regularizers.1.down2.0.1.running_var"
+    cases.assert_missing_key_named(fixture["state_dict"], FORMAT, deleted, named)
 
 
 def test_missing_width_key_is_named(fixture):
     state = dict(fixture["state_dict"])
     del state["cost_regularization.2.conv0.conv.weight"]
-    message = import_error(state, FORMAT)
+    message = cases.import_error(state, FORMAT)
     assert "missing key" in message and "cost_regularization.2.conv0.conv.weight" in message
 
 
@@ -206,18 +197,19 @@ def test_unknown_key_is_named(fixture):
         "cost_regularization.0.deconv10.conv.weight": torch.zeros(2, 2, 3, 3, 3),
         "refine_network.conv1.weight": torch.zeros(4, 4, 3, 3),
     }
-    assert_unknown_keys_named(fixture["state_dict"], FORMAT, added)
+    cases.assert_unknown_keys_named(fixture["state_dict"], FORMAT, added)
 
 
 def test_wrong_shape_is_named(fixture):
-    assert_wrong_shape_named(fixture["state_dict"], FORMAT, "feature_extraction.out2.weight", (8, 6, 1, 1), "feature.out2.weight")
+    state = fixture["state_dict"]
+    cases.assert_wrong_shape_named(state, FORMAT, "feature_extraction.out2.weight", (8, 6, 1, 1), "feature.out2.weight")
 
 
 def test_cli_writes_nothing_on_error(fixture, tmp_path, capsys):
     state = dict(fixture["state_dict"])
     del state["feature_extraction.deconv2.conv.bn.weight"]
     ckpt = upstream_checkpoint(fixture, tmp_path / "broken.ckpt", state)
-    assert_cli_writes_nothing(capsys, FORMAT, ckpt, "feature.up1.fuse.1.weight")
+    cases.assert_cli_writes_nothing(capsys, FORMAT, ckpt, "feature.up1.fuse.1.weight")
 
 
 def test_other_networks_keys_are_refused():
@@ -230,14 +222,14 @@ def test_other_networks_keys_are_refused():
     mvsnet = {"feature.conv0.conv.weight": torch.zeros(1), "cost_regularization.conv0.conv.weight": torch.zeros(1)}
     for state in (cas, mvsnet):
         assert not fmt.matches(set(state))
-        assert "not a 'ucsnet' checkpoint" in import_error(state, FORMAT)
+        assert "not a 'ucsnet' checkpoint" in cases.import_error(state, FORMAT)
 
 
 def test_other_format_names_this_one(fixture):
     """A UCSNet checkpoint imported as another format names 'ucsnet'."""
     state = dict(fixture["state_dict"])
-    others = [name for name in installed_formats(FORMAT) if not format_module(name).matches(set(state))]
-    assert_other_formats_name(state, FORMAT, others)
+    others = [name for name in cases.installed_formats(FORMAT) if not format_module(name).matches(set(state))]
+    cases.assert_other_formats_name(state, FORMAT, others)
 
 
 def test_bad_options_name_the_field():
