@@ -38,7 +38,7 @@ from typing import Any
 
 import torch
 
-from mvg.weights.common import ConversionError, rename_keys
+from mvg.weights.common import COST_REG_ENCODER, ConversionError, negate_scores, rename_keys
 
 MODEL = "cas_mvsnet"
 SOURCE = "https://github.com/alibaba/cascade-stereo (CasMVSNet/) at 2ae7da65515c82025383a0fbee8d6fe063dc7101"
@@ -64,13 +64,7 @@ _FEATURE_CONVS = {
 }
 #: Conv-BN-ReLU blocks of upstream's CostRegNet -> mvg's CostRegNet.
 _REG_BLOCKS = {
-    "conv0": "conv0",
-    "conv1": "down1.0",
-    "conv2": "down1.1",
-    "conv3": "down2.0",
-    "conv4": "down2.1",
-    "conv5": "down3.0",
-    "conv6": "down3.1",
+    **COST_REG_ENCODER,
     "conv7": "up3",
     "conv9": "up2",
     "conv11": "up1",
@@ -167,11 +161,7 @@ def convert(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     if missing:
         shown = ", ".join(repr(k) for k in missing[:6])
         raise ConversionError(f"missing keys [{shown}{', ...' if len(missing) > 6 else ''}] ({len(missing)} in all)")
-    converted = rename_keys(state, RULES)
-    for stage in range(_NUM_STAGES):
-        key = f"regularizers.{stage}.prob.weight"
-        converted[key] = -converted[key]
-    return converted
+    return negate_scores(rename_keys(state, RULES))
 
 
 __all__ = ["MODEL", "RULES", "SOURCE", "convert", "expected_keys", "matches", "model_config"]

@@ -19,6 +19,19 @@ _NESTING_KEYS = ("model", "state_dict", "model_state_dict", "net")
 _WRAPPER_PREFIXES = ("module.", "model.", "net.")
 
 
+#: The encoder blocks of the MVSNet family's 3-D U-Net (``CostRegNet`` of MVSNet_pytorch, CasMVSNet and
+#: UCSNet: ``conv0`` at full width, then two blocks per halving) -> mvg's ``CostRegNet`` modules.
+COST_REG_ENCODER: dict[str, str] = {
+    "conv0": "conv0",
+    "conv1": "down1.0",
+    "conv2": "down1.1",
+    "conv3": "down2.0",
+    "conv4": "down2.1",
+    "conv5": "down3.0",
+    "conv6": "down3.1",
+}
+
+
 class ConversionError(ValueError):
     """The upstream keys do not fit a format (the message names them)."""
 
@@ -119,6 +132,15 @@ def rename_keys(
     return out
 
 
+def negate_scores(converted: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``converted`` with every bias-free last convolution ``*.prob.weight`` negated.
+
+    Upstream regularisers that output a *score* (``softmax(score)``) become mvg's, which output a
+    *cost* (``softmax(-cost)``): exact, every product and sum changes sign only.
+    """
+    return {key: (-value if key.endswith(".prob.weight") else value) for key, value in converted.items()}
+
+
 def _names(keys: Sequence[str], limit: int = 6) -> str:
     keys = sorted(keys)
     shown = ", ".join(repr(k) for k in keys[:limit])
@@ -162,4 +184,12 @@ def load_converted(
     model.load_state_dict({k: v.to(expected[k].dtype) for k, v in weights.items()}, strict=True)
 
 
-__all__ = ["ConversionError", "load_converted", "read_upstream_state_dict", "rename_keys", "strip_prefixes"]
+__all__ = [
+    "COST_REG_ENCODER",
+    "ConversionError",
+    "load_converted",
+    "negate_scores",
+    "read_upstream_state_dict",
+    "rename_keys",
+    "strip_prefixes",
+]

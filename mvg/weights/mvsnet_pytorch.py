@@ -28,7 +28,7 @@ from typing import Any
 
 import torch
 
-from mvg.weights.common import ConversionError, rename_keys
+from mvg.weights.common import COST_REG_ENCODER, ConversionError, negate_scores, rename_keys
 
 MODEL = "mvsnet"
 SOURCE = {"repo": "https://github.com/xy-guo/MVSNet_pytorch", "commit": "e0f2ae3d7cb2dd13807b775f2075682eaa7f1521"}
@@ -43,15 +43,7 @@ _SIGNATURE = (
 )
 _BN = r"(weight|bias|running_mean|running_var|num_batches_tracked)"
 #: Upstream's 3-D U-Net blocks -> mvg's CostRegNet modules.
-_REG_BLOCKS = {
-    "conv0": "conv0",
-    "conv1": "down1.0",
-    "conv2": "down1.1",
-    "conv3": "down2.0",
-    "conv4": "down2.1",
-    "conv5": "down3.0",
-    "conv6": "down3.1",
-}
+_REG_BLOCKS = COST_REG_ENCODER
 _REG_UP = {"conv7": "up3", "conv9": "up2", "conv11": "up1"}
 
 RULES: list[tuple[str, str]] = [
@@ -100,10 +92,7 @@ def convert(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
             "before the refinement; its train.py and eval.py build MVSNet(refine=False)), so there is no "
             "upstream behaviour to import; remove the refine_network.* keys to import the rest"
         )
-    converted = rename_keys(state_dict, RULES, ignore=IGNORE)
-    if "regularizer.prob.weight" in converted:
-        converted["regularizer.prob.weight"] = -converted["regularizer.prob.weight"]
-    return converted
+    return negate_scores(rename_keys(state_dict, RULES, ignore=IGNORE))
 
 
 __all__ = ["IGNORE", "MODEL", "RULES", "SOURCE", "convert", "matches", "model_config"]

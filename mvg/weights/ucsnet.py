@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from mvg.weights.common import ConversionError, rename_keys
+from mvg.weights.common import COST_REG_ENCODER, ConversionError, negate_scores, rename_keys
 
 MODEL = "ucsnet"
 SOURCE = {"repo": "https://github.com/touristCheng/UCSNet", "commit": "a1361810f47b420941a1e7b32e24f37c305f0953"}
@@ -42,13 +42,7 @@ _HEADS = {"out1": "out4", "out2": "out2", "out3": "out1"}
 _DECODER = {"deconv1": "up2", "deconv2": "up1"}
 #: CostRegNet blocks -> mvg CostRegNet blocks (``conv`` = convolution, ``bn`` = BatchNorm).
 _REGULARIZER = {
-    "conv0": "conv0",
-    "conv1": "down1.0",
-    "conv2": "down1.1",
-    "conv3": "down2.0",
-    "conv4": "down2.1",
-    "conv5": "down3.0",
-    "conv6": "down3.1",
+    **COST_REG_ENCODER,
     "deconv7": "up3",
     "deconv8": "up2",
     "deconv9": "up1",
@@ -113,8 +107,7 @@ def model_config(state: Mapping[str, torch.Tensor]) -> dict[str, Any]:
 
 def convert(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The weights under mvg's names; each stage's ``prob`` weight negated (score -> cost)."""
-    converted = rename_keys(state, _RULES)
-    return {k: (-v if k.endswith(".prob.weight") else v) for k, v in converted.items()}
+    return negate_scores(rename_keys(state, _RULES))
 
 
 __all__ = ["MODEL", "SOURCE", "convert", "matches", "model_config"]
