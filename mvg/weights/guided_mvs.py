@@ -58,7 +58,7 @@ from typing import Any
 
 import torch
 
-from mvg.weights.common import ConversionError
+from mvg.weights.common import ConversionError, negate_scores
 
 SOURCE = {
     "repo": "https://github.com/andreaconti/multi-view-guided-multi-view-stereo",
@@ -211,7 +211,7 @@ def convert(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     converted = dict(_format(network).convert(state))
     if network == "mvsnet":
         # MVSNet_pytorch's softmax(score) is negated by its format; the authors' is softmax(-cost).
-        converted["regularizer.prob.weight"] = -converted["regularizer.prob.weight"]
+        converted = negate_scores(converted)
     return converted
 
 
