@@ -2,13 +2,23 @@
 
 One command::
 
-    python experiments/scan24_sfm.py [--scene DIR] [--out DIR] [--ckpt CKPT]
+    python experiments/scan24_sfm.py [--scene DIR] [--out DIR] [--ckpt CKPT] [--size 288x384] [--name guided]
 
 1. ``mvg sfm`` on ../shared/data/dtu-scan24-subset/images (skipped when ``--scene`` exists);
-2. ``mvg reconstruct --hints sfm --guidance fmvg`` at 288x384;
-3. pictures in ``--out``: the reference image, its single-view SfM hints, the aggregated and
-   occlusion-filtered hints of 5 views, the predicted depth, and the fused point cloud splatted
-   into the reference camera and into a camera turned by 20 degrees.
+2. ``mvg reconstruct --hints sfm --guidance fmvg`` (or ``--guidance none``) at ``--size``;
+3. pictures in ``--out`` (``scan24_sfm_NAME.png``): the reference image, its single-view SfM
+   hints, the aggregated and occlusion-filtered hints of 5 views, the predicted depth, and the
+   fused point cloud splatted into the reference camera and into a camera turned by 20 degrees.
+
+``--compare LABEL=NAME:HxW ...`` instead draws earlier runs side by side, a row each
+(``scan24_compare.png``). The pictures of docs/RESULTS.md::
+
+    python experiments/scan24_sfm.py                                  # the demo network, 288x384
+    python experiments/scan24_sfm.py --ckpt checkpoints/patchmatchnet-dtu.pt --guidance none \
+        --size 576x768 --name dtu-unguided
+    python experiments/scan24_sfm.py --ckpt checkpoints/patchmatchnet-dtu-fmvg.pt --size 576x768 --name dtu-fmvg
+    python experiments/scan24_sfm.py --compare demo=guided:288x384 upstream-dtu=dtu-unguided:576x768 \
+        dtu-fmvg=dtu-fmvg:576x768
 """
 
 from __future__ import annotations
@@ -57,49 +67,113 @@ def turned(cam_from_world: np.ndarray, centre: np.ndarray, degrees: float) -> np
     return about @ cam_from_world
 
 
+def reconstruct(scene: Path, recon: Path, ckpt: Path | None, guidance: str, size: tuple[int, int]) -> None:
+    """``mvg reconstruct`` of ``scene`` into ``recon`` (skipped when its fused cloud exists)."""
+    if (recon / "fused.ply").is_file():
+        return
+    hints = ["--hints", "sfm", "--guidance", guidance] if guidance != "none" else ["--guidance", "none"]
+    ckpt_args = [] if ckpt is None else ["--ckpt", str(ckpt)]
+    subprocess.run([sys.executable, "-m", "mvg", "reconstruct", "--scene", str(scene), *hints, "--views", "5",
+                    "--data-option", f"height={size[0]}", "--data-option", f"width={size[1]}", *ckpt_args,
+                    "--out", str(recon)], check=True)  # fmt: skip
+
+
+def views(scene: Path, size: tuple[int, int]) -> tuple[dict, dict]:
+    """The reference sample with its single-view SfM hints, and with the fmvg hints of 5 views."""
+    common = dict(num_views=5, height=size[0], width=size[1], hint_source="sfm", fixed_hints=True, density=1.0)
+    return MVSDataset(scene, guidance="g", **common)[0], MVSDataset(scene, guidance="fmvg", **common)[0]
+
+
+def result_row(label: str, recon: Path, single: dict, size: tuple[int, int], out_size: tuple[int, int]) -> list:
+    """``[depth, cloud, cloud turned 20 degrees]`` panels of one reconstruction, at ``out_size``."""
+    import cv2
+
+    lo, hi = float(single["depth_min"]), float(single["depth_max"])
+    depth = read_pfm(recon / "depth_est" / f"{int(single['view_ids'][0]):08d}.pfm")
+    depth = cv2.resize(depth, out_size[::-1], interpolation=cv2.INTER_NEAREST)
+    cloud = trimesh.load(recon / "fused.ply")
+    points, colors = np.asarray(cloud.vertices), np.asarray(cloud.colors)
+    scale = out_size[0] / size[0]
+    intrinsics = single["intrinsics"][0].double().numpy().copy()
+    intrinsics[:2] *= scale
+    cam = single["cam_from_world"][0].double().numpy()
+    centre = np.median(points, axis=0) if len(points) else np.zeros(3)
+    return [
+        (f"{label}: depth", viz.colorize_depth(depth, lo, hi)),
+        (f"fused cloud ({len(points)} pts)", splat(points, colors, intrinsics, cam, out_size)),
+        ("fused cloud, turned 20 deg", splat(points, colors, intrinsics, turned(cam, centre, 20.0), out_size)),
+    ]
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        height, width = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH, e.g. 576x768, got {text!r}") from None
+    return height, width
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scene", type=Path, default=RUNS / "data" / "dtu-scan24-sfm")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "images")
     parser.add_argument("--ckpt", type=Path, default=None, help="default: the packaged guided demo network")
+    parser.add_argument("--guidance", default="fmvg", help="fmvg (SfM hints of 5 views), or none (unguided)")
+    parser.add_argument("--size", type=parse_size, default=(288, 384), help="HEIGHTxWIDTH of the depth maps")
+    parser.add_argument("--name", default="guided", help="pictures go to scan24_sfm_NAME.png")
+    parser.add_argument("--compare", nargs="+", metavar="LABEL=NAME:HxW", default=None,
+                        help="instead: one picture (scan24_compare.png) of earlier runs, a row each")
     args = parser.parse_args(argv)
     configure_logging()
-    mvg = [sys.executable, "-m", "mvg"]
     if not (args.scene / "pair.txt").is_file():
         images = SHARED_DATA / "dtu-scan24-subset" / "images"
-        subprocess.run([*mvg, "sfm", "--images", str(images), "--out", str(args.scene), "--single-camera",
-                        "--max-image-size", "800"], check=True)  # fmt: skip
-    recon = RUNS / "scan24-recon"
-    size = ["--data-option", "height=288", "--data-option", "width=384"]
-    ckpt = [] if args.ckpt is None else ["--ckpt", str(args.ckpt)]
-    if not (recon / "fused.ply").is_file():
-        subprocess.run([*mvg, "reconstruct", "--scene", str(args.scene), "--hints", "sfm", "--guidance", "fmvg",
-                        "--views", "5", *size, *ckpt, "--out", str(recon)], check=True)  # fmt: skip
-
-    common = dict(num_views=5, height=288, width=384, hint_source="sfm", fixed_hints=True, density=1.0)
-    single = MVSDataset(args.scene, guidance="g", **common)[0]
-    fused_hints = MVSDataset(args.scene, guidance="fmvg", **common)[0]
-    image = single["images"][0].permute(1, 2, 0).numpy()
-    lo, hi = float(single["depth_min"]), float(single["depth_max"])
-    depth = read_pfm(recon / "depth_est" / f"{int(single['view_ids'][0]):08d}.pfm")
-    radius = viz.default_hint_radius(288, 384)
-    cloud = trimesh.load(recon / "fused.ply")
-    points, colors = np.asarray(cloud.vertices), np.asarray(cloud.colors)
-    intrinsics = single["intrinsics"][0].double().numpy()
-    cam = single["cam_from_world"][0].double().numpy()
-    centre = np.median(points, axis=0)
-    panel = viz.grid([
-        [("reference image", viz.to_rgb8(image)),
-         (f"SfM hints, 1 view ({int((single['hints'] > 0).sum())})", viz.colorize_hints(single["hints"][0], lo, hi, radius=radius)),
-         (f"fmvg hints, 5 views ({int((fused_hints['hints'] > 0).sum())})", viz.colorize_hints(fused_hints["hints"][0], lo, hi, radius=radius))],
-        [("guided depth", viz.colorize_depth(depth, lo, hi)),
-         (f"fused cloud ({len(points)} pts)", splat(points, colors, intrinsics, cam, (288, 384))),
-         ("fused cloud, turned 20 deg", splat(points, colors, intrinsics, turned(cam, centre, 20.0), (288, 384)))],
-    ])  # fmt: skip
+        subprocess.run([sys.executable, "-m", "mvg", "sfm", "--images", str(images), "--out", str(args.scene),
+                        "--single-camera", "--max-image-size", "800"], check=True)  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
-    viz.save_png(args.out / "scan24_sfm_guided.png", panel)
-    print(f"wrote {args.out / 'scan24_sfm_guided.png'}")
+    out_size = (288, 384)
+    if args.compare:
+        rows = []
+        for item in args.compare:
+            label, _, rest = item.partition("=")
+            name, _, size_text = rest.partition(":")
+            size = parse_size(size_text)
+            single, _ = views(args.scene, size)
+            rows.append(result_row(label, recon_dir(name), single, size, out_size))
+        path = args.out / "scan24_compare.png"
+        viz.save_png(path, viz.grid(rows))
+        print(f"wrote {path}")
+        return 0
+    recon = recon_dir(args.name)
+    reconstruct(args.scene, recon, args.ckpt, args.guidance, args.size)
+    single, fused_hints = views(args.scene, args.size)
+    image = cv2_resize(single["images"][0].permute(1, 2, 0).numpy(), out_size)
+    lo, hi = float(single["depth_min"]), float(single["depth_max"])
+    radius = viz.default_hint_radius(*args.size)
+    hint_panels = [
+        ("reference image", viz.to_rgb8(image)),
+        (f"SfM hints, 1 view ({int((single['hints'] > 0).sum())})",
+         cv2_resize(viz.colorize_hints(single["hints"][0], lo, hi, radius=radius), out_size)),
+        (f"fmvg hints, 5 views ({int((fused_hints['hints'] > 0).sum())})",
+         cv2_resize(viz.colorize_hints(fused_hints["hints"][0], lo, hi, radius=radius), out_size)),
+    ]  # fmt: skip
+    panel = viz.grid([hint_panels, result_row(args.guidance, recon, single, args.size, out_size)])
+    path = args.out / f"scan24_sfm_{args.name}.png"
+    viz.save_png(path, panel)
+    print(f"wrote {path}")
     return 0
+
+
+def recon_dir(name: str) -> Path:
+    """Where run ``name`` reconstructs (``guided``: the original folder)."""
+    return RUNS / ("scan24-recon" if name == "guided" else f"scan24-recon-{name}")
+
+
+def cv2_resize(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    if image.shape[:2] == tuple(size):
+        return image
+    return cv2.resize(image, size[::-1], interpolation=cv2.INTER_AREA)
 
 
 if __name__ == "__main__":

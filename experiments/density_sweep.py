@@ -1,0 +1,239 @@
+"""Guided depth against its own hints: error against hint density, at the data's native size.
+
+For each test set and hint condition, every method is evaluated with ``mvg eval --json`` on the same
+samples with the same hints (fmvg: aggregated from every view and occlusion-filtered, seed 0):
+
+- ``interpolation``: the hints linearly interpolated over their Delaunay triangulation, nearest
+  hint outside the hull (``mvg eval --baseline interpolation``), no network;
+- ``prior``: GuideNet's dense hint prior (``mvg eval --baseline prior``), no network;
+- ``recommended``: ``checkpoints/recommended.pt``;
+- ``unguided``: the best unguided network the project has (``--unguided CKPT``; default
+  ``checkpoints/patchmatchnet-dtu.pt``, the upstream DTU-trained PatchmatchNet), run without hints.
+
+Test sets: the last 40 % of the HoloLens sequence (352x512, 4 views, the part no shipped network
+was fine-tuned on), the synthetic 256x320 test scenes (5 views), and ICL-NUIM living room 1
+(480x640, 4 views, exact depth, first ``--icl-limit`` samples). Hint conditions: densities 0,
+0.1, 0.5, 1, 3 and 10 %; 3 % with 1 % relative noise and 5 % outliers (``noisy``); 3 % along
+scan lines (``lines``); every one on HoloLens, a subset on the others (:data:`SET_CONDITIONS`;
+``--conditions`` for more). The targets of the recommended model are checked and printed.
+
+Writes the section "Against interpolation and the upstream weights" of docs/RESULTS.md and the
+plot docs/images/density_sweep.png.
+
+    python experiments/density_sweep.py [--unguided CKPT] [--sets hololens synth icl] [--report-only]
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from runner import REPO, RESULTS, SHARED_DATA, _mvg, configure_logging, hololens_parts, markdown_table
+from runner import write_results_section
+
+SECTION = "Against interpolation and the upstream weights (this session)"
+PLOT = REPO / "docs" / "images" / "density_sweep.png"
+DENSITIES = (0.0, 0.001, 0.005, 0.01, 0.03, 0.1)
+#: condition name -> extra ``mvg eval`` arguments.
+CONDITIONS: dict[str, tuple[str, ...]] = {
+    **{f"d{d:g}": ("--density", f"{d:g}") for d in DENSITIES},
+    "noisy": ("--density", "0.03", "--data-option", "hint_noise=0.01", "--data-option", "hint_outliers=0.05"),
+    "lines": ("--density", "0.03", "--data-option", "hint_pattern=lines"),
+}
+METHODS = ("interpolation", "prior", "recommended", "unguided")
+#: The conditions run on each test set by default (the HoloLens test part gets every one).
+SET_CONDITIONS = {
+    "hololens": tuple(CONDITIONS),
+    "synth": ("d0", "d0.005", "d0.03", "noisy"),
+    "icl": ("d0", "d0.005", "d0.03"),
+}
+METRICS = ("err_rel_0.02", "err_rel_0.02_nonhint")
+
+
+def test_sets(icl_limit: int) -> dict[str, tuple[str, ...]]:
+    """name -> ``mvg eval`` data arguments."""
+    from pretrained import synth256
+
+    _, hololens_test = hololens_parts(0.6)
+    return {
+        "hololens": ("--data", str(hololens_test), "--layout", "rgbd", "--poses", "world_from_cam",
+                     "--depth-scale", "1000", "--views", "4", "--data-option", "keyframes=keyframes.txt"),
+        "synth": ("--data", synth256(), "--split", "test", "--views", "5"),
+        "icl": ("--data", str(SHARED_DATA / "iclnuim-livingroom1-synthetic"), "--layout", "rgbd",
+                "--poses", "world_from_cam", "--views", "4", "--data-option", "min_baseline=0.1",
+                "--limit", str(icl_limit)),
+    }  # fmt: skip
+
+
+def result_path(method: str, test_set: str, condition: str) -> Path:
+    return RESULTS / "density" / f"{method}__{test_set}-{condition}.json"
+
+
+def run_one(method: str, source: tuple[str, ...], test_set: str, data_args: Sequence[str], condition: str) -> None:
+    """One cached evaluation; ``source`` is ``("--ckpt", PATH)`` or ``("--baseline", NAME)``."""
+    path = result_path(method, test_set, condition)
+    if path.is_file():
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    hints = ("--guidance", "fmvg", *CONDITIONS[condition]) if method != "unguided" else ("--guidance", "none")
+    _mvg(["eval", *source, *data_args, *hints, "--seed", "0", "--json", str(path)], 2)
+
+
+def sources(unguided: Path) -> dict[str, tuple[str, ...]]:
+    return {
+        "interpolation": ("--baseline", "interpolation"),
+        "prior": ("--baseline", "prior"),
+        "recommended": ("--ckpt", str(REPO / "checkpoints" / "recommended.pt")),
+        "unguided": ("--ckpt", str(unguided)),
+    }
+
+
+def load(method: str, test_set: str, condition: str) -> dict | None:
+    path = result_path(method, test_set, "d0" if method == "unguided" else condition)
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def table(test_set: str, metric: str) -> str:
+    header = ["method", *CONDITIONS]
+    rows = []
+    for method in METHODS:
+        cells: list[object] = [method]
+        for condition in CONDITIONS:
+            values = load(method, test_set, condition)
+            no_hints = condition == "d0" and method in ("interpolation", "prior")
+            cells.append("-" if values is None or no_hints else float(values[metric]))
+        rows.append(cells)
+    return markdown_table(header, rows)
+
+
+def target_checks(test_set: str) -> list[str]:
+    """The recommended model's targets on ``test_set`` (err_rel_0.02_nonhint), met or missed."""
+    metric = "err_rel_0.02_nonhint"
+    lines = []
+    for condition, factor in (("d0.03", 1.0), ("d0.1", 1.0), ("d0.005", 0.8), ("d0.001", 0.8), ("noisy", 0.8), ("lines", 0.8)):
+        ours, interp = load("recommended", test_set, condition), load("interpolation", test_set, condition)
+        if ours is None or interp is None:
+            continue
+        ratio = ours[metric] / max(interp[metric], 1e-12)
+        verdict = "met" if ratio <= factor else "missed"
+        lines.append(f"- {condition}: recommended {ours[metric]:.4f} vs interpolation {interp[metric]:.4f} "
+                     f"= {ratio:.2f}x (target <= {factor:g}x): **{verdict}**")  # fmt: skip
+    ours, unguided = load("recommended", test_set, "d0"), load("unguided", test_set, "d0")
+    if ours is not None and unguided is not None:
+        metric = "err_rel_0.02"
+        ratio = ours[metric] / max(unguided[metric], 1e-12)
+        verdict = "met" if ratio <= 1.05 else "missed"
+        lines.append(f"- no hints: recommended {ours[metric]:.4f} vs unguided {unguided[metric]:.4f} "
+                     f"= {ratio:.2f}x (target <= 1.05x): **{verdict}**")  # fmt: skip
+    return lines
+
+
+# -- the plot (OpenCV; no plotting library is a dependency) -------------------------------------
+
+_COLOURS = {"interpolation": (0, 0, 0), "prior": (120, 120, 120), "recommended": (30, 90, 220), "unguided": (220, 60, 40)}
+
+
+def _panel(test_set: str, metric: str, size: tuple[int, int] = (360, 480)):
+    """One chart: ``metric`` against density (log axis; 0 % drawn at the left edge)."""
+    import cv2
+    import numpy as np
+
+    height, width = size
+    image = np.full((height, width, 3), 255, np.uint8)
+    left, right, top, bottom = 60, 20, 30, 50
+    xs = [math.log10(d) if d > 0 else math.log10(0.0003) for d in DENSITIES]
+    x0, x1 = min(xs), max(xs)
+    values = {m: [load(m, test_set, f"d{d:g}") for d in DENSITIES] for m in METHODS}
+    y_max = max([v[metric] for vs in values.values() for v in vs if v is not None] + [0.05])
+    y_max = min(1.0, math.ceil(y_max * 10) / 10)
+
+    def point(x: float, y: float) -> tuple[int, int]:
+        px = left + (x - x0) / (x1 - x0) * (width - left - right)
+        py = height - bottom - y / y_max * (height - top - bottom)
+        return int(round(px)), int(round(py))
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.rectangle(image, point(x0, 0), point(x1, y_max), (200, 200, 200), 1)
+    for tick in np.linspace(0, y_max, 6):
+        cv2.putText(image, f"{tick:.2f}", (5, point(x0, tick)[1] + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    for d, x in zip(DENSITIES, xs):
+        label = "0" if d == 0 else f"{d * 100:g}%"
+        px = point(x, 0)[0]
+        cv2.putText(image, label, (px - 12, height - bottom + 18), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    for method, series in values.items():
+        pts = [point(x, v[metric]) for x, v in zip(xs, series) if v is not None and not (method in ("interpolation", "prior") and x == xs[0])]
+        if method == "unguided" and series[0] is not None:  # no hints: a horizontal reference line
+            y = series[0][metric]
+            pts = [point(x0, y), point(x1, y)]
+        for a, b in zip(pts, pts[1:]):
+            cv2.line(image, a, b, _COLOURS[method], 2, cv2.LINE_AA)
+        for p in pts if method != "unguided" else []:
+            cv2.circle(image, p, 3, _COLOURS[method], -1, cv2.LINE_AA)
+    cv2.putText(image, f"{test_set}: {metric} vs hint density", (left, 20), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    for i, method in enumerate(METHODS):
+        y = top + 15 + 16 * i
+        cv2.line(image, (width - 150, y - 4), (width - 130, y - 4), _COLOURS[method], 2)
+        cv2.putText(image, method, (width - 125, y), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return image[:, :, ::-1]  # RGB
+
+
+def plot(test_sets: Sequence[str]) -> Path:
+    import numpy as np
+
+    from mvg.viz import save_png
+
+    panels = [_panel(name, "err_rel_0.02_nonhint") for name in test_sets]
+    save_png(PLOT, np.concatenate(panels, axis=1))
+    return PLOT
+
+
+def report(test_sets: Sequence[str], unguided: Path) -> int:
+    parts = []
+    for name in test_sets:
+        parts.append(f"**{name}**, err_rel_0.02_nonhint (pixels without a hint):\n\n{table(name, 'err_rel_0.02_nonhint')}")
+        parts.append(f"**{name}**, err_rel_0.02 (all valid pixels):\n\n{table(name, 'err_rel_0.02')}")
+        checks = target_checks(name)
+        if checks:
+            parts.append(f"Targets of the recommended model on {name}:\n\n" + "\n".join(checks))
+    body = "\n\n".join(parts)
+    body += f"\n\n![error against density](images/{PLOT.name})\n\n"
+    body += f"`unguided` = `{unguided.relative_to(REPO) if unguided.is_relative_to(REPO) else unguided}` without hints. "
+    body += "Regenerate: `python experiments/density_sweep.py`."
+    print(body)
+    plot(test_sets)
+    write_results_section(SECTION, body)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--unguided", type=Path, default=REPO / "checkpoints" / "patchmatchnet-dtu.pt")
+    parser.add_argument("--sets", nargs="+", default=["hololens", "synth", "icl"], choices=["hololens", "synth", "icl"])
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--icl-limit", type=int, default=10)
+    parser.add_argument("--conditions", nargs="+", choices=list(CONDITIONS), help="default: SET_CONDITIONS per set")
+    parser.add_argument("--report-only", action="store_true")
+    args = parser.parse_args(argv)
+    configure_logging()
+    if not args.report_only:
+        data = test_sets(args.icl_limit)
+        srcs = sources(args.unguided)
+        for name in args.sets:
+            for method in args.methods:
+                if method == "recommended" and not Path(srcs[method][1]).is_file():
+                    continue
+                wanted = args.conditions or SET_CONDITIONS[name]
+                for condition in ("d0",) if method == "unguided" else wanted:
+                    if condition == "d0" and method in ("interpolation", "prior"):
+                        continue
+                    run_one(method, srcs[method], name, data[name], condition)
+    return report(args.sets, args.unguided)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,191 @@
+"""The upstream DTU-trained PatchmatchNet in mvg, and guided PatchmatchNets fine-tuned from it.
+
+Rows:
+
+- ``pt-patchmatchnet-dtu``: ``checkpoints/patchmatchnet-dtu.pt``, the upstream weights converted by
+  ``mvg import-weights --format patchmatchnet`` (unguided, not trained here);
+- ``pt-patchmatchnet-fmvg-synth`` -> ``pt-patchmatchnet-fmvg``: initialised from it, guided with
+  3 % fmvg hints, fine-tuned on the synthetic scenes at 256x320 and then on the first 60 % of the
+  HoloLens sequence at its native 352x512 (Adam 1e-4, batch 1, 4 or 5 views);
+- ``pt-patchmatchnet-rand-synth`` -> ``pt-patchmatchnet-rand``: the same with a random hint
+  condition per sample (``hint_augment``): no hints with probability 0.25, otherwise a density
+  log-uniform in [0.1 %, 10 %], so it must stay a good unguided network;
+- ``old-patchmatchnet-{none,fmvg}``: the shipped ``checkpoints/patchmatchnet-{none,fmvg}.pt``
+  (trained from scratch at 128x160 / 128x192), for comparison;
+- ``interpolation``: no network, the same fmvg hints linearly interpolated
+  (``mvg eval --baseline interpolation``).
+
+Tests: the last 40 % of the HoloLens sequence at its native 352x512, 4 views, fmvg hints at
+0 %, 0.5 %, 3 % and 10 % (seed 0); the synthetic 256x320 test scenes at 3 % and 0 %.
+
+    python experiments/pretrained.py [--synth-iters 150] [--hololens-iters 150] [--rows fmvg rand]
+    python experiments/pretrained.py --report-only
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from runner import METRICS, REPO, RESULTS, RUNS, Row, _mvg, configure_logging, evaluate, hololens_parts
+from runner import markdown_table, train, write_results_section
+
+DTU = "pt-patchmatchnet-dtu"
+UPSTREAM = REPO.parent / "shared" / "upstream" / "patchmatchnet" / "params_000007.ckpt"
+#: Per-sample hint conditions of the ``rand`` rows (mvg.data.sample.HintAugment).
+AUGMENT = "{density: [0.001, 0.1], empty: 0.25}"
+#: name -> training hint arguments.
+VARIANTS = {"fmvg": ("--density", "0.03"), "rand": ("--set", f"data.options.hint_augment={AUGMENT}")}
+#: HoloLens test conditions: name -> density.
+DENSITIES = {"d0": 0.0, "d0.005": 0.005, "d0.03": 0.03, "d0.1": 0.1}
+COMMON = ("--lr", "1e-4", "--workers", "1", "--checkpoint-every", "25", "--log-every", "10", "--batch-size", "1")
+
+
+def synth256() -> str:
+    """32 synthetic scenes of 6 views at 256x320 (seed 2027), generated once: 26 train / 3 val / 3 test."""
+    root = RUNS / "data" / "synth256"
+    if not (root / "train.txt").is_file():
+        subprocess.run(
+            [sys.executable, "-m", "mvg", "synth", "--out", str(root), "--scenes", "32", "--views", "6",
+             "--height", "256", "--width", "320", "--seed", "2027"],
+            check=True, cwd=REPO,
+        )  # fmt: skip
+    return str(root)
+
+
+def hololens_args(root: str | Path) -> tuple[str, ...]:
+    """The HoloLens part at its native size (540x360 centre-cropped to 512x352), 3 sources."""
+    return ("--data", str(root), "--layout", "rgbd", "--poses", "world_from_cam", "--depth-scale", "1000",
+            "--views", "4", "--data-option", "keyframes=keyframes.txt")  # fmt: skip
+
+
+def imported_dtu() -> Path:
+    """``$MVG_RUNS/pt-patchmatchnet-dtu/last.pt``: the upstream checkpoint converted."""
+    last = RUNS / DTU / "last.pt"
+    if not last.is_file():
+        if not UPSTREAM.is_file():
+            raise FileNotFoundError(f"{UPSTREAM}: the upstream PatchmatchNet checkpoint is needed")
+        last.parent.mkdir(parents=True, exist_ok=True)
+        _mvg(["import-weights", "--format", "patchmatchnet", "--ckpt", str(UPSTREAM), "--out", str(last)], 2)
+    return last
+
+
+def rows(variant: str, synth_iters: int, hololens_iters: int, finetune_root: str) -> list[Row]:
+    hints = VARIANTS[variant]
+    synth = Row(
+        f"pt-patchmatchnet-{variant}-synth",
+        ("--model", "patchmatchnet", "--guidance", "fmvg", "--data", synth256(), "--split", "train", "--views", "5",
+         *hints, *COMMON),
+        synth_iters,
+        init=DTU,
+        threads=1,
+    )  # fmt: skip
+    tune = Row(
+        f"pt-patchmatchnet-{variant}",
+        ("--model", "patchmatchnet", "--guidance", "fmvg", "--data", finetune_root, "--layout", "rgbd",
+         "--poses", "world_from_cam", "--depth-scale", "1000", "--views", "4", *hints, *COMMON,
+         "--set", "data.options.keyframes=keyframes.txt"),
+        hololens_iters,
+        init=synth.name,
+        threads=1,
+    )  # fmt: skip
+    return [synth, tune]
+
+
+def evaluate_all(name: str, test_root: str, *, threads: int) -> None:
+    """Every test of row ``name`` (a trained row, or ``interpolation``); an unguided network only
+    without hints (it would ignore them)."""
+    unguided = name in UNGUIDED
+    for cond, density in DENSITIES.items():
+        if unguided and density > 0:
+            continue
+        args = (*hololens_args(test_root), "--guidance", "fmvg", "--density", f"{density:g}", "--seed", "0")
+        _one(name, f"hololens352-{cond}", args, threads)
+    for cond, density in (("d0", 0.0), ("d0.03", 0.03)):
+        if unguided and density > 0:
+            continue
+        args = ("--data", synth256(), "--split", "test", "--views", "5", "--guidance", "fmvg",
+                "--density", f"{density:g}", "--seed", "0")  # fmt: skip
+        _one(name, f"synth256-{cond}", args, threads)
+
+
+def _one(name: str, test: str, args: tuple[str, ...], threads: int) -> None:
+    result = RESULTS / f"{name}__{test}.json"
+    if name == "interpolation":
+        if "--density" in args and args[args.index("--density") + 1] == "0":
+            return  # no hints, nothing to interpolate
+        if not result.is_file():
+            _mvg(["eval", "--baseline", "interpolation", *args, "--json", str(result)], threads)
+        return
+    from runner import Test
+
+    evaluate(Row(name, (), 0), Test(test, args), threads=threads)
+
+
+def link_shipped() -> list[str]:
+    """``old-patchmatchnet-*`` rows pointing at the shipped checkpoints."""
+    names = []
+    for guidance in ("none", "fmvg"):
+        name = f"old-patchmatchnet-{guidance}"
+        last = RUNS / name / "last.pt"
+        if not last.exists():
+            last.parent.mkdir(parents=True, exist_ok=True)
+            last.symlink_to(REPO / "checkpoints" / f"patchmatchnet-{guidance}.pt")
+        names.append(name)
+    return names
+
+
+#: The rows of unguided networks.
+UNGUIDED = (DTU, "old-patchmatchnet-none")
+ORDER = ("interpolation", DTU, "pt-patchmatchnet-fmvg", "pt-patchmatchnet-rand", "old-patchmatchnet-none",
+         "old-patchmatchnet-fmvg", "pt-patchmatchnet-fmvg-synth", "pt-patchmatchnet-rand-synth")  # fmt: skip
+
+
+def report() -> int:
+    table = []
+    for name in ORDER:
+        for path in sorted(RESULTS.glob(f"{name}__*352-*.json")) + sorted(RESULTS.glob(f"{name}__synth256-*.json")):
+            values = json.loads(path.read_text())
+            table.append([name, path.stem.split("__")[1], values["images"], *(values[m] for m in METRICS)])
+    if not table:
+        print("no results yet")
+        return 1
+    body = markdown_table(["row", "test", "images", *METRICS], table)
+    print(body)
+    write_results_section("Upstream weights: PatchmatchNet from DTU, fine-tuned with guidance", body)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--synth-iters", type=int, default=150)
+    parser.add_argument("--hololens-iters", type=int, default=150)
+    parser.add_argument("--rows", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--train-only", action="store_true")
+    parser.add_argument("--eval-only", action="store_true", help="evaluate the rows that exist, train nothing")
+    parser.add_argument("--report-only", action="store_true")
+    args = parser.parse_args(argv)
+    configure_logging()
+    if args.report_only:
+        return report()
+    finetune_root, test_root = (str(p) for p in hololens_parts(0.6))
+    imported_dtu()
+    names = ["interpolation", DTU, *link_shipped()]
+    for variant in args.rows:
+        for row in rows(variant, args.synth_iters, args.hololens_iters, finetune_root):
+            if not args.eval_only:
+                train(row)
+        names.append(f"pt-patchmatchnet-{variant}")
+    if not args.train_only:
+        for name in names:
+            if name == "interpolation" or (RUNS / name / "last.pt").exists():
+                evaluate_all(name, test_root, threads=2)
+    return report()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
