@@ -16,7 +16,7 @@ One command::
     python experiments/scan24_sfm.py                                  # the demo network, 288x384
     python experiments/scan24_sfm.py --ckpt checkpoints/patchmatchnet-dtu.pt --guidance none \
         --size 576x768 --name dtu-unguided
-    python experiments/scan24_sfm.py --ckpt checkpoints/patchmatchnet-dtu-fmvg.pt --size 576x768 --name dtu-fmvg
+    python experiments/scan24_sfm.py --ckpt checkpoints/patchmatchnet-fmvg-dtu.pt --size 576x768 --name dtu-fmvg
     python experiments/scan24_sfm.py --compare demo=guided:288x384 upstream-dtu=dtu-unguided:576x768 \
         dtu-fmvg=dtu-fmvg:576x768
 """
