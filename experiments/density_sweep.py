@@ -82,11 +82,11 @@ def run_one(method: str, source: tuple[str, ...], test_set: str, data_args: Sequ
     _mvg(["eval", *source, *data_args, *hints, "--seed", "0", "--json", str(path)], 2)
 
 
-def sources(unguided: Path) -> dict[str, tuple[str, ...]]:
+def sources(unguided: Path, recommended: Path) -> dict[str, tuple[str, ...]]:
     return {
         "interpolation": ("--baseline", "interpolation"),
         "prior": ("--baseline", "prior"),
-        "recommended": ("--ckpt", str(REPO / "checkpoints" / "recommended.pt")),
+        "recommended": ("--ckpt", str(recommended)),
         "unguided": ("--ckpt", str(unguided)),
     }
 
@@ -190,7 +190,30 @@ def plot(test_sets: Sequence[str]) -> Path:
     return PLOT
 
 
-def report(test_sets: Sequence[str], unguided: Path) -> int:
+#: What the numbers say (session 7; rewrite when the rows change).
+FINDINGS = """\
+**Where each wins.** On the HoloLens test part every fill of the hints beats every network measured:
+the prior (local plane fits) is best with clean hints from 0.5 % up (3 %: 0.040 against
+interpolation's 0.058 on non-hint pixels; 10 %: 0.019 vs 0.031), since indoor RGB-D scenes are
+mostly planes; interpolation is better when the hints are noisy (0.141 vs 0.186) or on scan lines
+(0.087 vs 0.098), where the plane fits follow the wrong points. Without hints the best network is the
+upstream DTU-trained PatchmatchNet (0.839); ours trained here are worse (0.86-0.90). The candidate
+`recommended` measured here is the hint blend (`experiments/recommended.py`, row `rec-blend`:
+`patchmatchnet-fmvg-dtu-robust.pt` frozen, a blend head trained 250 steps): it is exactly its network
+without hints (0.856, within 2 % of the DTU network), but with hints it stays far behind its own
+prior (3 %: 0.198 vs 0.040; 0.1 %: 0.555 vs 0.311): its head has not learned to ignore the network
+where the network is wrong, so it is **not shipped** and no `checkpoints/recommended.pt` exists yet.
+On the synthetic scenes (sharp depth edges) and ICL-NUIM the two fills are close (3 %: 0.063 /
+0.055 prior vs 0.066 / 0.059 interpolation); the fine-tuned guided PatchmatchNets reach 0.164
+there, the upstream DTU network without hints 0.184. MVS has not yet earned its place against the
+hints on any of these sets at our training scale (a few hundred CPU steps)."""
+
+
+def _shown(path: Path) -> str:
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
+def report(test_sets: Sequence[str], unguided: Path, recommended: Path) -> int:
     parts = []
     for name in test_sets:
         parts.append(f"**{name}**, err_rel_0.02_nonhint (pixels without a hint):\n\n{table(name, 'err_rel_0.02_nonhint')}")
@@ -200,7 +223,8 @@ def report(test_sets: Sequence[str], unguided: Path) -> int:
             parts.append(f"Targets of the recommended model on {name}:\n\n" + "\n".join(checks))
     body = "\n\n".join(parts)
     body += f"\n\n![error against density](images/{PLOT.name})\n\n"
-    body += f"`unguided` = `{unguided.relative_to(REPO) if unguided.is_relative_to(REPO) else unguided}` without hints. "
+    body += f"`unguided` = `{_shown(unguided)}` without hints; `recommended` = `{_shown(recommended)}`. "
+    body = f"{FINDINGS}\n\n{body}"
     body += "Regenerate: `python experiments/density_sweep.py`."
     print(body)
     plot(test_sets)
@@ -213,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--unguided", type=Path, default=REPO / "checkpoints" / "patchmatchnet-dtu.pt")
+    parser.add_argument("--recommended", type=Path, default=REPO / "checkpoints" / "recommended.pt",
+                        help="the guided model measured as `recommended` (a candidate's checkpoint before it ships)")
     parser.add_argument("--sets", nargs="+", default=["hololens", "synth", "icl"], choices=["hololens", "synth", "icl"])
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--icl-limit", type=int, default=10)
@@ -222,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging()
     if not args.report_only:
         data = test_sets(args.icl_limit)
-        srcs = sources(args.unguided)
+        srcs = sources(args.unguided, args.recommended)
         for name in args.sets:
             for method in args.methods:
                 if method == "recommended" and not Path(srcs[method][1]).is_file():
@@ -232,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
                     if condition == "d0" and method in ("interpolation", "prior"):
                         continue
                     run_one(method, srcs[method], name, data[name], condition)
-    return report(args.sets, args.unguided)
+    return report(args.sets, args.unguided, args.recommended)
 
 
 if __name__ == "__main__":

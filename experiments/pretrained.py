@@ -143,6 +143,23 @@ ORDER = ("interpolation", DTU, "pt-patchmatchnet-fmvg", "pt-patchmatchnet-rand",
          "old-patchmatchnet-fmvg", "pt-patchmatchnet-fmvg-synth", "pt-patchmatchnet-rand-synth")  # fmt: skip
 
 
+#: What the numbers say (session 7; rewrite when the rows change).
+NOTE = """\
+HoloLens test part at its native 352x512 (25 keyframes, 3 sources), fmvg hints, seed 0;
+synthetic: the 256x320 test scenes (18 images). The upstream DTU-trained PatchmatchNet, imported
+(`checkpoints/patchmatchnet-dtu.pt`), is the best unguided network the project has: 0.839 on
+HoloLens against 0.902 for our `patchmatchnet-none.pt`, and 0.184 against 0.919 on the synthetic
+scenes. Fine-tuned from it with guidance (80 synthetic + 100 HoloLens steps, Adam 1e-4;
+`checkpoints/patchmatchnet-fmvg-dtu.pt`, `-robust.pt`), 3 % fmvg hints: 0.467 / 0.503 on HoloLens,
+0.157 / 0.158 synthetic. That is a clear guidance gain over the same network unguided, but on
+HoloLens it is behind our from-scratch `patchmatchnet-fmvg.pt` (0.411, trained 600 + 200 steps)
+and far behind interpolation of the same hints (0.055; 0.059 synthetic). PatchmatchNet gains least
+from guidance (the paper's own finding: only the first iteration's similarity is modulated) and 100
+real-data steps are few. DTU scan 24 guided by its own SfM points: `docs/images/scan24_compare.png`
+(`python experiments/scan24_sfm.py --compare ...`, see its docstring). Regenerate:
+`python experiments/pretrained.py --synth-iters 80 --hololens-iters 100`."""
+
+
 def report() -> int:
     table = []
     for name in ORDER:
@@ -152,7 +169,7 @@ def report() -> int:
     if not table:
         print("no results yet")
         return 1
-    body = markdown_table(["row", "test", "images", *METRICS], table)
+    body = markdown_table(["row", "test", "images", *METRICS], table) + f"\n\n{NOTE}"
     print(body)
     write_results_section("Upstream weights: PatchmatchNet from DTU, fine-tuned with guidance", body)
     return 0

@@ -17,8 +17,9 @@ One command::
     python experiments/scan24_sfm.py --ckpt checkpoints/patchmatchnet-dtu.pt --guidance none \
         --size 576x768 --name dtu-unguided
     python experiments/scan24_sfm.py --ckpt checkpoints/patchmatchnet-fmvg-dtu.pt --size 576x768 --name dtu-fmvg
-    python experiments/scan24_sfm.py --compare demo=guided:288x384 upstream-dtu=dtu-unguided:576x768 \
-        dtu-fmvg=dtu-fmvg:576x768
+    python experiments/scan24_sfm.py --compare "demo CAS-MVSNet, fmvg, 288x384=guided:288x384" \
+        "upstream DTU PatchmatchNet, unguided, 576x768=dtu-unguided:576x768" \
+        "PatchmatchNet DTU+fmvg fine-tuned, 576x768=dtu-fmvg:576x768"
 """
 
 from __future__ import annotations
