@@ -35,6 +35,8 @@ from runner import REPO, RESULTS, SHARED_DATA, _mvg, configure_logging, hololens
 from runner import write_results_section
 
 SECTION = "Against interpolation and the upstream weights (this session)"
+#: The full tables (docs/results/density.md; runner.RESULT_PAGES).
+FULL_SECTION = "Error against hint density: interpolation, prior and networks"
 PLOT = REPO / "docs" / "images" / "density_sweep.png"
 DENSITIES = (0.0, 0.001, 0.005, 0.01, 0.03, 0.1)
 #: condition name -> extra ``mvg eval`` arguments.
@@ -103,7 +105,7 @@ def table(test_set: str, metric: str) -> str:
         cells: list[object] = [method]
         for condition in CONDITIONS:
             values = load(method, test_set, condition)
-            no_hints = condition == "d0" and method in ("interpolation", "prior")
+            no_hints = (condition == "d0" and method in ("interpolation", "prior")) or (condition != "d0" and method == "unguided")
             cells.append("-" if values is None or no_hints else float(values[metric]))
         rows.append(cells)
     return markdown_table(header, rows)
@@ -222,13 +224,19 @@ def report(test_sets: Sequence[str], unguided: Path, recommended: Path) -> int:
         if checks:
             parts.append(f"Targets of the recommended model on {name}:\n\n" + "\n".join(checks))
     body = "\n\n".join(parts)
-    body += f"\n\n![error against density](images/{PLOT.name})\n\n"
+    body += f"\n\n![error against density](../images/{PLOT.name})\n\n"
     body += f"`unguided` = `{_shown(unguided)}` without hints; `recommended` = `{_shown(recommended)}`. "
-    body = f"{FINDINGS}\n\n{body}"
     body += "Regenerate: `python experiments/density_sweep.py`."
+    body = f"{FINDINGS}\n\n{body}"
     print(body)
     plot(test_sets)
-    write_results_section(SECTION, body)
+    write_results_section(FULL_SECTION, body)
+    short = f"HoloLens test part (352x512), `err_rel_0.02_nonhint`:\n\n{table(test_sets[0], 'err_rel_0.02_nonhint')}\n\n"
+    short += f"![error against density](images/{PLOT.name})\n\n"
+    short += ("Every fill of the hints beats every network measured; the prior wins with clean hints, interpolation "
+              "with noisy ones. Full tables and why: [results/density.md](results/density.md); "
+              "`python experiments/density_sweep.py`.")
+    write_results_section(SECTION, short)
     return 0
 
 

@@ -214,6 +214,8 @@ RESULT_PAGES: dict[str, str] = {
     "Table 2: guided depth completion vs guided MVS (synthetic training)": "table2.md",
     "Table 3: CAS-MVSNet-fmvg, guided stages and hint downsampling": "table3.md",
     "Table 6: hint density, noise and outliers at test time (synthetic test scenes)": "table6.md",
+    "Error against hint density: interpolation, prior and networks": "density.md",
+    "Upstream weights: PatchmatchNet from DTU, fine-tuned with guidance": "pretrained.md",
 }
 
 
