@@ -25,12 +25,11 @@ Tests: the last 40 % of the HoloLens sequence at its native 352x512, 4 views, fm
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 from runner import METRICS, REPO, RESULTS, RUNS, Row, _mvg, configure_logging, evaluate, hololens_parts
-from runner import markdown_table, train, write_results_section
+from runner import markdown_table, synth_scenes, train, write_results_section
 
 DTU = "pt-patchmatchnet-dtu"
 UPSTREAM = REPO.parent / "shared" / "upstream" / "patchmatchnet" / "params_000007.ckpt"
@@ -45,14 +44,7 @@ COMMON = ("--lr", "1e-4", "--workers", "1", "--checkpoint-every", "25", "--log-e
 
 def synth256() -> str:
     """32 synthetic scenes of 6 views at 256x320 (seed 2027), generated once: 26 train / 3 val / 3 test."""
-    root = RUNS / "data" / "synth256"
-    if not (root / "train.txt").is_file():
-        subprocess.run(
-            [sys.executable, "-m", "mvg", "synth", "--out", str(root), "--scenes", "32", "--views", "6",
-             "--height", "256", "--width", "320", "--seed", "2027"],
-            check=True, cwd=REPO,
-        )  # fmt: skip
-    return str(root)
+    return synth_scenes("synth256", scenes=32, views=6, height=256, width=320, seed=2027)
 
 
 def hololens_args(root: str | Path) -> tuple[str, ...]:

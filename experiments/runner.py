@@ -253,17 +253,22 @@ def write_results_section(title: str, body: str) -> None:
 METRICS = ("err_rel_0.01", "err_rel_0.02", "err_rel_0.05", "mae", "err_rel_0.02_nonhint", "mae_nonhint")
 
 
-def synth_data() -> str:
-    """The synthetic training/test scenes (``mvg synth``, 64 scenes of 8 views at 128x160, seed 2026),
-    generated once into ``$MVG_RUNS/data/synth128``; 52 train / 6 val / 6 test scenes."""
-    root = RUNS / "data" / "synth128"
+def synth_scenes(name: str, *, scenes: int, views: int, height: int, width: int, seed: int) -> str:
+    """``$MVG_RUNS/data/<name>``: ``mvg synth`` scenes, generated once (kept when its train.txt exists)."""
+    root = RUNS / "data" / name
     if not (root / "train.txt").is_file():
         subprocess.run(
-            [sys.executable, "-m", "mvg", "synth", "--out", str(root), "--scenes", "64", "--views", "8",
-             "--height", "128", "--width", "160", "--seed", "2026"],
+            [sys.executable, "-m", "mvg", "synth", "--out", str(root), "--scenes", str(scenes), "--views", str(views),
+             "--height", str(height), "--width", str(width), "--seed", str(seed)],
             check=True, cwd=REPO,
         )  # fmt: skip
     return str(root)
+
+
+def synth_data() -> str:
+    """The synthetic training/test scenes (``mvg synth``, 64 scenes of 8 views at 128x160, seed 2026),
+    generated once into ``$MVG_RUNS/data/synth128``; 52 train / 6 val / 6 test scenes."""
+    return synth_scenes("synth128", scenes=64, views=8, height=128, width=160, seed=2026)
 
 
 def synth_row(name: str, model: str, guidance: str, iters: int, *extra: str, density: float = 0.03) -> Row:
