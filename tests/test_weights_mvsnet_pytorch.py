@@ -20,6 +20,7 @@ from mvg.weights import build_imported, format_module, import_weights
 from mvg.weights import mvsnet_pytorch as fmt
 from mvg.weights.common import strip_prefixes
 import weights_cases as cases
+from weights_cases import mvg_batch, upstream_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -31,21 +32,6 @@ RTOL = 1e-4
 @pytest.fixture(scope="module")
 def fixture() -> dict:
     return torch.load(FIXTURE, map_location="cpu", weights_only=True)
-
-
-def upstream_checkpoint(fixture: dict, path: Path, state: dict | None = None) -> Path:
-    """Write ``state`` (default: the fixture's) as upstream's train.py saves it."""
-    state = fixture["state_dict"] if state is None else state
-    model = {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
-    torch.save({"epoch": 14, "model": model, "optimizer": {"state": {}, "param_groups": []}}, path)
-    return path
-
-
-def mvg_batch(fixture: dict) -> dict:
-    inputs = fixture["inputs"]
-    batch = {k: inputs[k] for k in ("intrinsics", "cam_from_world", "depth_values", "depth_min", "depth_max")}
-    batch["images"] = inputs["images_u8"].float() / 255.0
-    return batch
 
 
 def run_with_cost(model: torch.nn.Module, batch: dict) -> tuple[dict, torch.Tensor]:

@@ -19,6 +19,23 @@ from mvg.errors import CheckpointError
 from mvg.weights import FORMATS, build_imported, format_module
 
 
+def upstream_checkpoint(fixture: Mapping[str, Any], path: Path, state: Mapping[str, torch.Tensor] | None = None) -> Path:
+    """Write ``state`` (default: the fixture's ``state_dict``) as the upstream training scripts save
+    it: ``{"epoch", "model": DataParallel state dict (float32), "optimizer"}``."""
+    state = fixture["state_dict"] if state is None else state
+    model = {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+    torch.save({"epoch": 1, "model": model, "optimizer": {"state": {}, "param_groups": []}}, path)
+    return path
+
+
+def mvg_batch(fixture: Mapping[str, Any]) -> dict:
+    """The fixture's ``inputs`` as an mvg batch (``images_u8`` / 255)."""
+    inputs = fixture["inputs"]
+    batch = {k: inputs[k] for k in ("intrinsics", "cam_from_world", "depth_values", "depth_min", "depth_max")}
+    batch["images"] = inputs["images_u8"].float() / 255.0
+    return batch
+
+
 def import_error(state: Mapping[str, torch.Tensor], format: str, **options: Any) -> str:
     """The message of the :class:`CheckpointError` that importing ``state`` as ``format`` raises."""
     with pytest.raises(CheckpointError) as info:
