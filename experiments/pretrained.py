@@ -18,7 +18,7 @@ Rows:
 Tests: the last 40 % of the HoloLens sequence at its native 352x512, 4 views, fmvg hints at
 0 %, 0.5 %, 3 % and 10 % (seed 0); the synthetic 256x320 test scenes at 3 % and 0 %.
 
-    python experiments/pretrained.py [--synth-iters 150] [--hololens-iters 150] [--rows fmvg rand]
+    python experiments/pretrained.py [--synth-iters 80] [--hololens-iters 100] [--rows fmvg rand]
     python experiments/pretrained.py --report-only
 """
 
@@ -171,8 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--synth-iters", type=int, default=150)
-    parser.add_argument("--hololens-iters", type=int, default=150)
+    parser.add_argument("--synth-iters", type=int, default=80)
+    parser.add_argument("--hololens-iters", type=int, default=100)
     parser.add_argument("--rows", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--train-only", action="store_true")
     parser.add_argument("--eval-only", action="store_true", help="evaluate the rows that exist, train nothing")

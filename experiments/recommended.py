@@ -8,11 +8,13 @@ upstream DTU weights, blended per pixel with its hints' dense prior (:mod:`mvg.m
 3. the head trained on the synthetic 256x320 scenes, then on the HoloLens fine-tuning part at its
    native 352x512, with random hint conditions per sample (density log-uniform in [0.1 %, 10 %],
    relative noise up to 1 %, outliers up to 5 %);
-4. exported (weights only) to ``checkpoints/recommended.pt``.
+4. exported (weights only) to ``checkpoints/recommended.pt`` (``--no-export``: left in
+   ``$MVG_RUNS/rec-blend``; session 7 measured it with ``density_sweep.py --recommended`` and did not
+   ship it: it stays behind its own prior, see docs/results/density.md).
 
 Then ``python experiments/density_sweep.py`` measures it against interpolation and the prior.
 
-    python experiments/recommended.py [--synth-iters 150] [--hololens-iters 200]
+    python experiments/recommended.py [--synth-iters 150] [--hololens-iters 100]
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ def rows(synth_iters: int, hololens_iters: int, finetune_root: str) -> list[Row]
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--synth-iters", type=int, default=150)
-    parser.add_argument("--hololens-iters", type=int, default=200)
+    parser.add_argument("--hololens-iters", type=int, default=100)
     parser.add_argument("--no-export", action="store_true", help="train only; leave checkpoints/ as it is")
     args = parser.parse_args(argv)
     configure_logging()
