@@ -166,10 +166,6 @@ def test_other_checkpoint_is_not_casmvsnet(fixture):
 
 @pytest.mark.parametrize("other", sorted(set(FORMATS) - {"casmvsnet"}))
 def test_casmvsnet_checkpoint_given_as_another_format_names_casmvsnet(fixture, other):
-    try:
-        format_module(other)
-    except ModuleNotFoundError:
-        pytest.skip(f"format {other!r} is not implemented here")
     if format_module(other).matches(set(fixture["state_dict"])):
         pytest.skip(f"format {other!r} accepts CasMVSNet's key pattern")
     with pytest.raises(CheckpointError, match=r"its keys look like format 'casmvsnet'"):

@@ -16,7 +16,7 @@ import torch
 
 from mvg.cli import main as cli_main
 from mvg.errors import CheckpointError
-from mvg.weights import FORMATS, build_imported, format_module
+from mvg.weights import FORMATS, build_imported
 
 
 def upstream_checkpoint(fixture: Mapping[str, Any], path: Path, state: Mapping[str, torch.Tensor] | None = None) -> Path:
@@ -96,17 +96,8 @@ def assert_cli_writes_nothing(capsys: Any, format: str, ckpt: Path, named: str, 
 
 
 def installed_formats(exclude: str | None = None) -> list[str]:
-    """The formats of :data:`mvg.weights.FORMATS` whose module imports, less ``exclude``."""
-    found = []
-    for name in FORMATS:
-        if name == exclude:
-            continue
-        try:
-            format_module(name)
-        except ModuleNotFoundError:
-            continue
-        found.append(name)
-    return found
+    """The formats of :data:`mvg.weights.FORMATS`, less ``exclude``."""
+    return [name for name in FORMATS if name != exclude]
 
 
 def assert_other_formats_name(state: Mapping[str, torch.Tensor], this: str, others: list[str]) -> None:

@@ -96,6 +96,13 @@ def baseline_data_config(args: argparse.Namespace, baseline: str, root: Path, **
     return data_config_for_baseline(baseline, root, **_data_overrides(args, **extra))
 
 
+def predictor_data_config(args: argparse.Namespace, model, checkpoint: dict | None, root: Path, **extra):
+    """The DataConfig for what :func:`load_predictor` returned: a checkpoint's, or a baseline's."""
+    if checkpoint is None:
+        return baseline_data_config(args, model.name, root, **extra)
+    return data_config(args, checkpoint, root, **extra)
+
+
 def load_predictor(args: argparse.Namespace, device, *, default_ckpt: Path | None = None):
     """``(model, checkpoint)`` of ``--ckpt``, or ``(baseline, None)`` of ``--baseline`` (one of the
     two; ``default_ckpt`` when neither is given, an error when it is None)."""
@@ -146,11 +153,9 @@ def run(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     model, checkpoint = load_predictor(args, device)
     extra = {"layout": args.layout, "poses": args.poses, "depth_scale": args.depth_scale, "split": args.split}
+    data = predictor_data_config(args, model, checkpoint, args.data, **extra)
     if checkpoint is None:
-        data = baseline_data_config(args, model.name, args.data, **extra)
         log.info("%s baseline: %s hints at density %g, %d views, seed %d", model.name, data.guidance, data.density, data.num_views, data.seed)
-    else:
-        data = data_config(args, checkpoint, args.data, **extra)
     if data.guided and not model.guided:
         log.warning("the checkpoint is an unguided %s: the %s hints are not used", model.name, data.guidance)
     dataset = build_dataset(data, split="test")  # test.txt of a dataset root, unless --split

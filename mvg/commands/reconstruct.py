@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from mvg.commands.eval import add_baseline_argument, add_data_arguments, baseline_data_config, data_config
-from mvg.commands.eval import load_predictor, make_loader
+from mvg.commands.eval import add_baseline_argument, add_data_arguments, load_predictor, make_loader
+from mvg.commands.eval import predictor_data_config
 
 log = logging.getLogger(__name__)
 
@@ -229,10 +229,7 @@ def run(args: argparse.Namespace) -> int:
     default = None if args.ckpt is not None or args.baseline is not None else packaged_checkpoint(DEMO_CHECKPOINTS["fmvg"])
     model, checkpoint = load_predictor(args, device, default_ckpt=default)
     choose_hint_source(args, args.scene)
-    if checkpoint is None:
-        data = baseline_data_config(args, model.name, args.scene)
-    else:
-        data = data_config(args, checkpoint, args.scene)
+    data = predictor_data_config(args, model, checkpoint, args.scene)
     dataset = build_dataset(data)
     out = args.out if args.out is not None else args.scene / "mvg"
     prediction = predict_scene(model, dataset, device=device, workers=args.workers)

@@ -63,14 +63,7 @@ def format_module(name: str) -> ModuleType:
 
 
 def _available_formats() -> dict[str, ModuleType]:
-    found = {}
-    for name in FORMATS:
-        try:
-            found[name] = format_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != f"mvg.weights.{FORMATS[name]}":
-                raise
-    return found
+    return {name: format_module(name) for name in FORMATS}
 
 
 def _keys_seen_by(module: ModuleType, keys: Any) -> set[str]:
