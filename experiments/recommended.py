@@ -1,71 +1,196 @@
-"""The recommended model (``checkpoints/recommended.pt``): a guided PatchmatchNet fine-tuned from the
-upstream DTU weights, blended per pixel with its hints' dense prior (:mod:`mvg.models.blend`).
+"""The recommended model (``checkpoints/recommended.pt``): the robust guided PatchmatchNet
+(``checkpoints/patchmatchnet-fmvg-dtu-robust.pt``, fine-tuned from the upstream DTU weights) blended
+per pixel with its hints' dense prior by a trained U-Net head (:class:`mvg.models.blend.HintBlend`:
+outlier hints dropped first, then ``log depth = w log prior + (1 - w) log mvs + r``).
 
-1. the network: ``pt-patchmatchnet-rand`` of ``experiments/pretrained.py`` (the upstream
-   DTU-trained PatchmatchNet fine-tuned with a random hint density per sample, none for a quarter
-   of them, on the synthetic scenes and the first 60 % of the HoloLens sequence);
-2. ``mvg blend --network`` it: a fresh blend head, the network frozen;
-3. the head trained on the synthetic 256x320 scenes, then on the HoloLens fine-tuning part at its
-   native 352x512, with random hint conditions per sample (density log-uniform in [0.1 %, 10 %],
-   relative noise up to 1 %, outliers up to 5 %);
-4. exported (weights only) to ``checkpoints/recommended.pt`` (``--no-export``: left in
-   ``$MVG_RUNS/rec-blend``; session 7 measured it with ``density_sweep.py --recommended`` and did not
-   ship it: it stays behind its own prior, see docs/results/density.md).
+The network stays frozen, so it runs once per training sample and hint draw, not once per step:
 
-Then ``python experiments/density_sweep.py`` measures it against interpolation and the prior.
+1. ``mvg blend --network`` the robust PatchmatchNet: a fresh head (``$MVG_RUNS/rec2/blend0.pt``);
+2. cache: for the first 60 % of the HoloLens sequence (native 352x512, 4 views) and the synthetic
+   256x320 train scenes (5 views), ``--draws`` passes over every sample, each sample with its own
+   random hint condition (:data:`AUGMENT`: density log-uniform in [0.08 %, 12 %], relative noise up
+   to 1.5 %, outliers up to 8 %, uniform or scan-line pattern; fmvg hints, seeds per (seed, pass,
+   sample)), the hints cleaned (:meth:`HintBlend.clean_hints`) and the frozen network run on them
+   once; stored under ``$MVG_RUNS/rec2/cache`` (resumable);
+3. the head trained on random crops of the cached samples (:meth:`HintBlend.blend`, the code the
+   model runs at inference), L1 on log depth, Adam with a cosine schedule, resumable from
+   ``$MVG_RUNS/rec2/last.pt``;
+4. exported (weights only) to ``checkpoints/recommended.pt``.
 
-    python experiments/recommended.py [--synth-iters 150] [--hololens-iters 100]
+Then ``python experiments/density_sweep.py`` measures it against interpolation, the prior and the
+best unguided network.
+
+    python experiments/recommended.py [--draws 3] [--iters 1500] [--no-export]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import logging
+import math
 import sys
+import time
+from pathlib import Path
 
-from runner import REPO, RUNS, Row, _mvg, configure_logging, export_weights, hololens_parts, train
+import torch
+
+from runner import REPO, RUNS, _mvg, configure_logging, hololens_parts
 
 from pretrained import synth256
 
-NETWORK = "pt-patchmatchnet-rand"
-AUGMENT = "{density: [0.001, 0.1], noise: [0.0, 0.01], outliers: [0.0, 0.05]}"
-COMMON = ("--model", "hint_blend", "--guidance", "fmvg", "--lr", "1e-3", "--workers", "1", "--checkpoint-every", "25",
-          "--log-every", "10", "--set", f"data.options.hint_augment={AUGMENT}", "--set", "train.freeze=[network]")  # fmt: skip
+log = logging.getLogger("recommended")
+
+NETWORK = REPO / "checkpoints" / "patchmatchnet-fmvg-dtu-robust.pt"
+OUT = RUNS / "rec2"
+AUGMENT = {"density": (0.0008, 0.12), "noise": (0.0, 0.015), "outliers": (0.0, 0.08),
+           "patterns": ("uniform", "uniform", "lines")}  # fmt: skip
+CROP = (192, 256)
 
 
-def blend_init() -> str:
-    """``$MVG_RUNS/rec-blend0/last.pt``: the network with an untrained head (the row ``rec-blend0``)."""
-    last = RUNS / "rec-blend0" / "last.pt"
-    if not last.is_file():
-        last.parent.mkdir(parents=True, exist_ok=True)
-        _mvg(["blend", "--network", str(RUNS / NETWORK / "last.pt"), "--out", str(last)], 1)
-    return "rec-blend0"
+def data_configs() -> dict[str, object]:
+    """name -> the :class:`mvg.config.DataConfig` of a training set (hints drawn per sample)."""
+    from mvg.config import DataConfig
+
+    finetune, _ = hololens_parts(0.6)
+    options = {"hint_augment": AUGMENT}
+    return {
+        "hololens": DataConfig(root=str(finetune), layout="rgbd", guidance="fmvg", num_views=4, poses="world_from_cam",
+                               depth_scale=1000.0, options={**options, "keyframes": "keyframes.txt"}),
+        "synth": DataConfig(root=synth256(), guidance="fmvg", num_views=5, split="train", options=options),
+    }  # fmt: skip
 
 
-def rows(synth_iters: int, hololens_iters: int, finetune_root: str) -> list[Row]:
-    synth = Row("rec-blend-synth", (*COMMON, "--data", synth256(), "--split", "train", "--views", "5"), synth_iters,
-                init=blend_init())  # fmt: skip
-    tune = Row(
-        "rec-blend",
-        (*COMMON, "--data", finetune_root, "--layout", "rgbd", "--poses", "world_from_cam", "--depth-scale", "1000",
-         "--views", "4", "--set", "data.options.keyframes=keyframes.txt"),
-        hololens_iters,
-        init=synth.name,
-    )  # fmt: skip
-    return [synth, tune]
+def blend0() -> Path:
+    path = OUT / "blend0.pt"
+    if not path.is_file():
+        OUT.mkdir(parents=True, exist_ok=True)
+        _mvg(["blend", "--network", str(NETWORK), "--out", str(path)], 2)
+    return path
+
+
+def cache_part(model, name: str, data, draw: int) -> Path:
+    """``$MVG_RUNS/rec2/cache/{name}-{draw}.pt``: every sample of ``data`` under pass ``draw``'s
+    hints, with the frozen network's outputs on the cleaned hints (float16 images)."""
+    from mvg.fsutil import atomic_path
+    from mvg.train import build_dataset, set_epoch
+
+    path = OUT / "cache" / f"{name}-{draw}.pt"
+    if path.is_file():
+        return path
+    dataset = build_dataset(data, split="train")
+    set_epoch(dataset, draw)
+    samples, start = [], time.time()
+    with torch.inference_mode():
+        for index in range(len(dataset)):
+            item = dataset[index]
+            batch = {k: v[None] for k, v in item.items() if isinstance(v, torch.Tensor)}
+            raw = model.hints(batch)
+            hints = model.clean_hints(raw)
+            outputs = model.network({**batch, "hints": hints})
+            samples.append({
+                "image": item["images"][0].half(), "raw_hints": raw[0], "hints": hints[0],
+                "depth": outputs["depth"][0], "confidence": outputs["confidence"][0],
+                "gt": item["depth"], "mask": item["mask"].bool(),
+            })  # fmt: skip
+    with atomic_path(path) as tmp:
+        torch.save(samples, tmp)
+    log.info("cached %s pass %d: %d samples in %.0f s", name, draw, len(samples), time.time() - start)
+    return path
+
+
+def random_crop(samples: list[dict], generator: torch.Generator, size: tuple[int, int]) -> dict[str, torch.Tensor]:
+    """One batch: a random ``size`` crop of each sample (whole when smaller), stacked."""
+    out: dict[str, list[torch.Tensor]] = {}
+    for sample in samples:
+        height, width = sample["gt"].shape
+        ch, cw = min(size[0], height), min(size[1], width)
+        top = int(torch.randint(height - ch + 1, (1,), generator=generator))
+        left = int(torch.randint(width - cw + 1, (1,), generator=generator))
+        for key, value in sample.items():
+            out.setdefault(key, []).append(value[..., top : top + ch, left : left + cw].float())
+    return {key: torch.stack(values) for key, values in out.items()}
+
+
+def train_head(model, samples: list[dict], iters: int, *, batch_size: int, lr: float, seed: int) -> Path:
+    """Train ``model.head`` on ``samples``; checkpoints to ``$MVG_RUNS/rec2/last.pt`` (resumed)."""
+    from mvg.checkpoint import load_checkpoint, save_checkpoint
+    from mvg.models.common import masked_log_l1
+
+    last = OUT / "last.pt"
+    optimizer = torch.optim.Adam(model.head.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 0.5 * (1 + math.cos(math.pi * min(s / iters, 1.0))))
+    step = 0
+    if last.is_file():
+        ckpt = load_checkpoint(last)
+        model.load_state_dict(ckpt["state_dict"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step = int(ckpt["step"])
+        schedule.last_epoch = step
+    model.head.train()
+    model.network.eval()
+    running, start = 0.0, time.time()
+    while step < iters:
+        generator = torch.Generator().manual_seed(seed * 1_000_003 + step)
+        pick = torch.randint(len(samples), (batch_size,), generator=generator).tolist()
+        batch = random_crop([samples[i] for i in pick], generator, CROP)
+        outputs = model.blend(batch["image"], batch["raw_hints"], batch["hints"],
+                              {"depth": batch["depth"], "confidence": batch["confidence"]})  # fmt: skip
+        loss = masked_log_l1(outputs["depth"], batch["gt"], batch["mask"])
+        optimizer.zero_grad(set_to_none=True)
+        if loss.requires_grad:  # a batch whose crops hold no hint has nothing to train
+            loss.backward()
+            optimizer.step()
+        schedule.step()
+        step += 1
+        running += float(loss)
+        if step % 25 == 0 or step == iters:
+            log.info("step %d/%d loss %.5f lr %.2e (%.2f s/step)", step, iters, running / 25, schedule.get_last_lr()[0],
+                     (time.time() - start) / 25)  # fmt: skip
+            running, start = 0.0, time.time()
+        if step % 100 == 0 or step == iters:
+            save_checkpoint(last, model, optimizer=optimizer, step=step, config=model_config(iters, batch_size, lr, seed))
+    return last
+
+
+def model_config(iters: int, batch_size: int, lr: float, seed: int) -> dict:
+    """The checkpoint's run config: the evaluation defaults a user gets (fmvg hints, 4 views) and
+    how the head was trained (no data root: ``mvg eval --data`` names it)."""
+    from mvg.checkpoint import load_checkpoint
+    from mvg.config import from_dict, to_dict
+
+    config = from_dict(load_checkpoint(blend0())["config"])
+    data = dataclasses.replace(config.data, root="", options={}, num_views=4, density=0.03, guidance="fmvg")
+    train = dataclasses.replace(config.train, iters=iters, batch_size=batch_size, lr=lr, seed=seed, out="")
+    return to_dict(dataclasses.replace(config, data=data, train=train))
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--synth-iters", type=int, default=150)
-    parser.add_argument("--hololens-iters", type=int, default=100)
+    parser.add_argument("--draws", type=int, default=3, help="hint draws (passes) per training sample")
+    parser.add_argument("--iters", type=int, default=1500)
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--cache-only", action="store_true", help="build the cache and stop")
     parser.add_argument("--no-export", action="store_true", help="train only; leave checkpoints/ as it is")
     args = parser.parse_args(argv)
     configure_logging()
-    finetune_root, _ = hololens_parts(0.6)
-    for row in rows(args.synth_iters, args.hololens_iters, str(finetune_root)):
-        train(row)
+    from mvg.checkpoint import load_model
+
+    model, _ = load_model(blend0())
+    model.eval()
+    samples: list[dict] = []
+    for name, data in data_configs().items():
+        for draw in range(args.draws):
+            samples += torch.load(cache_part(model, name, data, draw), weights_only=False)
+    if args.cache_only:
+        return 0
+    last = train_head(model, samples, args.iters, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     if not args.no_export:
-        path = export_weights(Row("rec-blend", (), 0), REPO / "checkpoints" / "recommended.pt")
+        from runner import Row, export_weights
+
+        path = export_weights(Row(last.parent.name, (), 0), REPO / "checkpoints" / "recommended.pt")
         print(f"wrote {path}")
     return 0
 

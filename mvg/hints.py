@@ -36,6 +36,7 @@ __all__ = [
     "derive_seed",
     "filter_hints",
     "hints_density",
+    "reject_outlier_hints",
     "sample_hints",
 ]
 
@@ -518,3 +519,81 @@ def hints_density(hints: Any) -> Any:
     if _is_tensor(hints):
         return _like(np.ascontiguousarray(density, dtype=np.float32), hints)
     return float(density) if density.ndim == 0 else density
+
+
+def _reject_outliers_one(
+    hints: np.ndarray, neighbors: int, tolerance: float, mad_factor: float, min_agree: int, iterations: int
+) -> np.ndarray:
+    """One ``[H,W]`` map of :func:`reject_outlier_hints` (float32, a copy)."""
+    from scipy.spatial import cKDTree
+
+    out = hints.copy()
+    out[~(np.isfinite(out) & (out > 0))] = 0.0
+    for _ in range(iterations):
+        v, u = np.nonzero(out > 0)
+        if len(v) <= neighbors:
+            break
+        log_depth = np.log(out[v, u].astype(np.float64))
+        _, index = cKDTree(np.stack([v, u], 1)).query(np.stack([v, u], 1), neighbors + 1)
+        around = log_depth[index[:, 1:]]  # [N, neighbors]: the nearest other hints
+        median = np.median(around, axis=1)
+        spread = np.median(np.abs(around - median[:, None]), axis=1)
+        agree = np.count_nonzero(np.abs(around - log_depth[:, None]) <= tolerance, axis=1)
+        bad = (np.abs(log_depth - median) > tolerance + mad_factor * spread) & (agree < min_agree)
+        if not bad.any():
+            break
+        out[v[bad], u[bad]] = 0.0
+    return out
+
+
+def reject_outlier_hints(
+    hints: Any,
+    *,
+    neighbors: int = 8,
+    tolerance: float = 0.1,
+    mad_factor: float = 3.0,
+    min_agree: int = 2,
+    iterations: int = 2,
+) -> Any:
+    """Drops hints that disagree with the hints around them (sensor outliers, flying pixels).
+
+    A hint of depth ``d`` is dropped when ``|log d - m| > tolerance + mad_factor * s`` and fewer
+    than ``min_agree`` of its neighbours lie within ``tolerance`` of ``log d``, where ``m`` is the
+    median log depth of its ``neighbors`` nearest other hints (pixel distance) and ``s`` their
+    median absolute deviation from ``m``. On a smooth surface ``s`` is small and a hint
+    ``tolerance`` (relative, 0.1: about 10 %) off its neighbours goes; across a depth edge the
+    neighbours disagree among themselves (``s`` is large) or some of them, on the hint's own side,
+    agree with it, and the hint stays. Repeated ``iterations`` times (an outlier among the
+    neighbours widens ``s`` in the first pass).
+    Scale-free (log depth), so the setting does not depend on scene units. Maps with at most
+    ``neighbors`` hints are returned as they are.
+
+    On the HoloLens test frames (3 % fmvg hints with 1 % noise and 5 % outliers) it takes the
+    error rate of the hints' linear interpolation from 0.141 to 0.080 (``err_rel_0.02`` on
+    non-hint pixels), and changes exact hints little (docs/results/density.md).
+
+    Args:
+        hints: ``[..., H, W]`` depths (numpy or torch); only finite values ``> 0`` are hints.
+        neighbors: hints each one is compared with (>= 2).
+        tolerance: allowed log-depth difference on a smooth surface (>= 0).
+        mad_factor: allowed multiple of the neighbours' spread (>= 0).
+        min_agree: neighbours within ``tolerance`` that keep a hint (>= 1).
+        iterations: passes (>= 1).
+
+    Returns:
+        The hints with the rejected ones set to 0 (and non-hints 0), float32, like ``hints``
+        (a torch tensor on its device for torch input).
+    """
+    if isinstance(neighbors, bool) or not isinstance(neighbors, numbers.Integral) or neighbors < 2:
+        raise ValueError(f"neighbors: expected an integer >= 2, got {neighbors!r}")
+    for name, value in (("min_agree", min_agree), ("iterations", iterations)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+            raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
+    tolerance = _check_nonnegative("tolerance", tolerance, "a finite log-depth tolerance >= 0")
+    mad_factor = _check_nonnegative("mad_factor", mad_factor, "a finite factor >= 0")
+    arr = _to_numpy(hints, "hints", np.float32)
+    if arr.ndim < 2:
+        raise ValueError(f"hints: expected shape [..., H, W], got {_shape_str(arr.shape)}")
+    maps = arr.reshape(-1, *arr.shape[-2:])
+    out = np.stack([_reject_outliers_one(m, int(neighbors), tolerance, mad_factor, int(min_agree), int(iterations)) for m in maps])
+    return _like(np.ascontiguousarray(out.reshape(arr.shape)), hints)

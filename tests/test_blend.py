@@ -3,7 +3,7 @@
 Known answers: without hints every output is the network's own, to the bit (alone or in a mixed
 batch); the untrained head is the fixed blend ``exp(w log prior + (1 - w) log mvs)`` with
 ``w = sigmoid(blend_bias)``; on a plane the prior is exact, so a head that takes the prior gives the
-plane; training with the network frozen changes the head only.
+plane, also when outliers were added to its hints (they are dropped first); training with the network frozen changes the head only.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def test_without_hints_it_is_the_network_to_the_bit() -> None:
 def test_the_untrained_head_is_the_fixed_log_blend() -> None:
     batch = make_batch(2, height=32, width=48, num_depths=16, hint_density=0.08)
     net = build("mvsnet", seed=0, guided=True, **OPTIONS).eval()
-    model = _blend(net, blend_bias=1.5)
+    model = _blend(net, blend_bias=1.5, reject_outliers=False)
     with torch.no_grad():
         got = model(batch)
         mvs = net(batch)["depth"]
@@ -82,6 +82,40 @@ def test_a_head_that_takes_the_prior_gives_the_plane() -> None:
     torch.testing.assert_close(depth, torch.full_like(depth, 3.25), rtol=1e-6, atol=0)
 
 
+def test_outlier_hints_reach_neither_the_network_nor_the_prior() -> None:
+    """A plane's hints with a few moved far off it: cleaned, the blend is the plane again (and the
+    network saw the clean hints); without the cleaning the outliers show in the prior."""
+    batch = make_batch(1, height=32, width=48, num_depths=16, hint_density=0.0)
+    plane = torch.zeros(1, 1, 32, 48)
+    plane[0, 0, ::3, ::3] = 3.25
+    corrupted = plane.clone()
+    corrupted[0, 0, 10, 13], corrupted[0, 0, 22, 31] = 6.0, 1.5  # off the grid
+    net = build("mvsnet", seed=0, guided=True, **OPTIONS).eval()
+    model = _blend(net, blend_bias=30.0)
+    with torch.no_grad():
+        cleaned = model(with_hints(batch, corrupted))
+        assert torch.equal(model.clean_hints(corrupted), plane)
+        assert torch.equal(cleaned["depth"], torch.full_like(cleaned["depth"], 3.25))
+        raw = _blend(net, blend_bias=30.0, reject_outliers=False)(with_hints(batch, corrupted))
+        seen = []
+        model.network.register_forward_pre_hook(lambda module, args: seen.append(args[0]["hints"].clone()))
+        model(with_hints(batch, corrupted))
+    assert float((raw["depth"] - 3.25).abs().max()) > 1.0
+    assert len(seen) == 1 and torch.equal(seen[0], plane)  # the network was given the clean hints
+
+
+def test_blend_checks_its_inputs() -> None:
+    net = build("mvsnet", seed=0, guided=True, **OPTIONS).eval()
+    model = _blend(net)
+    outputs = {"depth": torch.ones(1, 8, 8), "confidence": torch.ones(1, 8, 8)}
+    hints = torch.zeros(1, 1, 8, 8)
+    with pytest.raises(ValueError, match=r"image: expected \[1, 3, 8, 8\]"):
+        model.blend(torch.zeros(1, 3, 8, 9), hints, hints, outputs)
+    with pytest.raises(ValueError, match=r"hints: expected \[1, 1, 8, 8\]"):
+        model.blend(torch.zeros(1, 3, 8, 8), hints, hints[:, :, :4], outputs)
+    assert model.blend(torch.zeros(1, 3, 8, 8), hints, hints, outputs)["depth"] is outputs["depth"]  # no hints
+
+
 def test_hint_density_counts_hints_in_windows() -> None:
     valid = torch.zeros(1, 1, 31, 31, dtype=torch.bool)
     valid[0, 0, 15, 15] = True
@@ -100,6 +134,10 @@ def test_config_errors_name_the_argument() -> None:
     spec = build_model("mvsnet", guided=True, **OPTIONS).config_dict()
     with pytest.raises(ValueError, match="residual_scale"):
         HintBlend.Config(network=spec, residual_scale=-1.0)
+    with pytest.raises(ValueError, match="width: expected a multiple of 4"):
+        HintBlend.Config(network=spec, width=6)
+    with pytest.raises(ValueError, match="levels: expected 1..8"):
+        HintBlend.Config(network=spec, levels=0)
     with pytest.raises(ValueError, match="is a guided model"):
         HintBlend(HintBlend.Config(network=spec), guided=False)
 

@@ -81,7 +81,8 @@ def test_hint_augment_draws_per_sample(root):
         ds.set_epoch(epoch)
         for index in range(len(ds)):
             rng = np.random.default_rng(hint_core.derive_seed(5, epoch, index, HINT_AUGMENT_STREAM))
-            density, noise, outliers = spec.draw(rng)
+            density, noise, outliers, pattern = spec.draw(rng)
+            assert pattern is None  # no patterns given: the options' own
             hints = ds[index]["hints"][0].numpy()
             expected = _expected(root, ds, index, "fmvg", epoch, density=density, noise=noise, outliers=outliers)
             np.testing.assert_array_equal(hints, expected)
@@ -96,13 +97,33 @@ def test_hint_augment_draws_per_sample(root):
 def test_hint_augment_draw_ranges():
     spec = HintAugment(density=(0.01, 0.1), empty=0.25, noise=(0.01, 0.03), outliers=(0.0, 0.05))
     rng = np.random.default_rng(0)
-    draws = np.array([spec.draw(rng) for _ in range(4000)])
+    draws = np.array([spec.draw(rng)[:3] for _ in range(4000)])
     kept = draws[draws[:, 0] > 0]
     assert abs(1 - len(kept) / len(draws) - 0.25) < 0.03
     assert kept[:, 0].min() >= 0.01 and kept[:, 0].max() <= 0.1
     assert abs(np.median(np.log(kept[:, 0])) - np.log(np.sqrt(0.01 * 0.1))) < 0.1  # log-uniform
     assert draws[:, 1].min() >= 0.01 and draws[:, 1].max() <= 0.03
     assert draws[:, 2].min() >= 0 and draws[:, 2].max() <= 0.05
+
+
+def test_hint_augment_draws_patterns(root):
+    """A pattern drawn per sample, every listed one seen; the sample's hints are that pattern's."""
+    spec = HintAugment(density=(0.05, 0.05), patterns=["uniform", "lines"])
+    rng = np.random.default_rng(0)
+    patterns = [spec.draw(rng)[3] for _ in range(200)]
+    assert set(patterns) == {"uniform", "lines"} and 60 < patterns.count("lines") < 140
+    ds = MVSDataset(root, guidance="g", num_views=3, stride=16, seed=5, hint_augment=spec)
+    for index in range(len(ds)):
+        rng = np.random.default_rng(hint_core.derive_seed(5, 0, index, HINT_AUGMENT_STREAM))
+        density, _, _, pattern = spec.draw(rng)
+        hints = ds[index]["hints"][0].numpy()
+        rows = np.flatnonzero(hints.any(axis=1))
+        if pattern == "lines":  # scan lines sqrt(8 / density) rows apart
+            assert len(rows) and np.all(np.diff(rows) >= int(np.sqrt(8 / density)) - 1)
+        else:
+            assert len(rows) > hints.shape[0] // 2
+    with pytest.raises(ValueError, match="hint_augment.patterns"):
+        HintAugment(patterns=["spiral"])
 
 
 @pytest.mark.parametrize(

@@ -38,20 +38,23 @@ class HintAugment:
 
     Each sample draws, from its own generator (``derive_seed(seed, epoch, index, 3)``): with
     probability ``empty`` no hints at all; otherwise a density log-uniform in ``density``, a
-    relative noise uniform in ``noise`` and an outlier fraction uniform in ``outliers``. The draws
-    replace :class:`HintOptions`' ``density``/``noise``/``outliers`` for that sample.
+    relative noise uniform in ``noise``, an outlier fraction uniform in ``outliers`` and, when
+    ``patterns`` is not empty, one of those sampling patterns (each equally likely). The draws
+    replace :class:`HintOptions`' ``density``/``noise``/``outliers`` (and ``pattern``) for that sample.
 
     Attributes:
         density: ``(min, max)`` fractions in (0, 1], min <= max.
         empty: probability in [0, 1] of a sample without hints.
         noise: ``(min, max)`` relative Gaussian noise std, >= 0.
         outliers: ``(min, max)`` fractions in [0, 1].
+        patterns: sampling patterns to draw from (:data:`HINT_PATTERNS`); empty: keep the options' own.
     """
 
     density: tuple[float, float] = (0.03, 0.03)
     empty: float = 0.0
     noise: tuple[float, float] = (0.0, 0.0)
     outliers: tuple[float, float] = (0.0, 0.0)
+    patterns: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         for name, low_bound, high_bound in (("density", 0.0, 1.0), ("noise", 0.0, math.inf), ("outliers", 0.0, 1.0)):
@@ -68,6 +71,11 @@ class HintAugment:
             object.__setattr__(self, name, (low, high))
         if not (0.0 <= self.empty <= 1.0):
             raise ValueError(f"hint_augment.empty: expected a probability in [0, 1], got {self.empty!r}")
+        patterns = (self.patterns,) if isinstance(self.patterns, str) else tuple(self.patterns)
+        bad = [p for p in patterns if p not in HINT_PATTERNS]
+        if bad:
+            raise ValueError(f"hint_augment.patterns: expected names from {HINT_PATTERNS}, got {bad}")
+        object.__setattr__(self, "patterns", patterns)
 
     @classmethod
     def from_value(cls, value: "HintAugment | Mapping[str, Any] | None") -> "HintAugment | None":
@@ -81,14 +89,16 @@ class HintAugment:
             raise ValueError(f"hint_augment: unknown keys {unknown}; expected some of {sorted(f.name for f in fields(cls))}")
         return cls(**value)
 
-    def draw(self, rng: np.random.Generator) -> tuple[float, float, float]:
-        """``(density, noise, outliers)`` of one sample (density 0: no hints)."""
+    def draw(self, rng: np.random.Generator) -> tuple[float, float, float, str | None]:
+        """``(density, noise, outliers, pattern)`` of one sample (density 0: no hints; pattern None:
+        the options' own)."""
         empty = rng.random() < self.empty
         low, high = self.density
         density = float(np.exp(rng.uniform(np.log(low), np.log(high))))
         noise = float(rng.uniform(*self.noise))
         outliers = float(rng.uniform(*self.outliers))
-        return (0.0 if empty else density), noise, outliers
+        pattern = self.patterns[int(rng.integers(len(self.patterns)))] if self.patterns else None
+        return (0.0 if empty else density), noise, outliers, pattern
 
 
 @dataclass(frozen=True)
@@ -156,8 +166,8 @@ class HintOptions:
             return self
         if rng is None:
             raise ValueError("rng: required when hint_augment is set")
-        density, noise, outliers = self.augment.draw(rng)
-        return replace(self, density=density, noise=noise, outliers=outliers, augment=None)
+        density, noise, outliers, pattern = self.augment.draw(rng)
+        return replace(self, density=density, noise=noise, outliers=outliers, pattern=pattern or self.pattern, augment=None)
 
 
 @dataclass

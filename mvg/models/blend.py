@@ -1,21 +1,32 @@
-"""A guided MVS network and the dense prior of its own hints, blended per pixel by a learned weight.
+"""A guided MVS network and the dense prior of its own hints, blended per pixel by a learned head.
 
 Dense exact hints make depth mostly a completion problem: on indoor RGB-D frames the hints' dense
 prior (:func:`mvg.models.guidenet.hint_prior`, local plane fits) is already better than any MVS
 network trained here, and an MVS network earns its place where the prior is weak: far from every
 hint, across depth edges, when the hints are sparse or wrong. :class:`HintBlend` holds one trained
-MVS network (``network``, guided or not) and a small head that sees the reference image, the two
-depths, the network's confidence and the local hint density, and outputs per pixel
+MVS network (``network``, guided or not) and does, per sample:
 
-    log depth = w * log prior + (1 - w) * log mvs + r,    w = sigmoid(a),  r = residual_scale * tanh(b),
+1. drops the hints that disagree with their neighbours (:func:`mvg.hints.reject_outlier_hints`,
+   ``reject_outliers``): sensor outliers would otherwise spread through both the prior and the
+   network's modulation;
+2. runs the network on the cleaned hints and computes their prior;
+3. a small U-Net head sees the reference image, the two depths, the network's confidence, the hint
+   mask with its local densities, the dropped hints, and the prior's bend away from a smooth fill,
+   and outputs per pixel
 
-so it can take the prior where it is reliable, the network where it is not, and correct both a
-little. A sample without hints gets the network's outputs untouched (``w = 0, r = 0``): with the
-network's own no-hint behaviour, the blend is exactly that network then.
+       log depth = w * log prior + (1 - w) * log mvs + r,    w = sigmoid(a),  r = residual_scale * tanh(b),
+
+   so it can take the prior where it is reliable, the network where it is not, and correct both
+   (at depth edges, between scan lines, where the hints are sparse). The untrained head is the prior
+   (``blend_bias`` 6: ``w = 0.998``, ``r = 0``).
+
+A sample without hints gets the network's outputs untouched (``w = 0, r = 0``): with the network's
+own no-hint behaviour, the blend is exactly that network then.
 
 Build one around a trained checkpoint with :func:`blend_from_checkpoint` (``mvg blend`` on the
 command line) and train the head with the network frozen: ``mvg train --model hint_blend --init
-BLEND.pt --set "train.freeze=[network]" ...``.
+BLEND.pt --set "train.freeze=[network]" ...``, or faster on cached network outputs
+(``experiments/recommended.py``, through :meth:`HintBlend.blend`).
 """
 
 from __future__ import annotations
@@ -36,8 +47,8 @@ from mvg.modulation import GuidanceConfig
 
 #: Windows (pixels) of the local hint-density features.
 _DENSITY_WINDOWS = (15, 63)
-#: Dilations of the head's 3x3 convolutions (receptive field 63 px).
-_DILATIONS = (1, 2, 4, 8, 16)
+#: Number of input feature channels of the head (see :meth:`HintBlend.features`).
+_FEATURES = 3 + 5 + len(_DENSITY_WINDOWS)
 
 
 def hint_density(valid: torch.Tensor, windows: tuple[int, ...] = _DENSITY_WINDOWS) -> torch.Tensor:
@@ -55,20 +66,45 @@ def hint_density(valid: torch.Tensor, windows: tuple[int, ...] = _DENSITY_WINDOW
 
 
 class BlendHead(nn.Module):
-    """``[B, C, H, W]`` features -> ``[B, 2, H, W]`` (blend logit, residual logit), full resolution."""
+    """``[B, C, H, W]`` features -> ``[B, 2, H, W]`` (blend logit, residual logit), full resolution.
 
-    def __init__(self, in_channels: int, width: int, blend_bias: float) -> None:
+    A small U-Net: ``levels`` stride-2 encoder steps (channels ``width * (1, 2, 3, 4, 4, ...)``,
+    two conv-GroupNorm-ReLU blocks each; GroupNorm, so a sample's output does not depend on the
+    batch), bilinear upsampling with skip connections back to full resolution, and a zero-initialised
+    output convolution whose bias is ``(blend_bias, 0)``. Any input size (no stride multiple needed).
+    """
+
+    def __init__(self, in_channels: int, width: int, blend_bias: float, levels: int = 4) -> None:
         super().__init__()
-        layers: list[nn.Module] = [ConvBnReLU(in_channels, width)]
-        layers += [ConvBnReLU(width, width, dilation=d) for d in _DILATIONS[1:]]
-        self.body = nn.Sequential(*layers)
+        channels = [width * min(i + 1, 4) if i else width for i in range(levels + 1)]
+
+        def block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
+            return nn.Sequential(
+                ConvBnReLU(c_in, c_out, stride=stride, norm="group", groups=4),
+                ConvBnReLU(c_out, c_out, norm="group", groups=4),
+            )
+
+        self.down = nn.ModuleList(
+            [block(in_channels, channels[0])] + [block(channels[i - 1], channels[i], 2) for i in range(1, levels + 1)]
+        )
+        self.up = nn.ModuleList([block(channels[i + 1] + channels[i], channels[i]) for i in range(levels)])
         self.out = nn.Conv2d(width, 2, 3, padding=1)
         nn.init.zeros_(self.out.weight)  # starts as the fixed blend w = sigmoid(blend_bias), r = 0
         with torch.no_grad():
             self.out.bias.copy_(torch.tensor([blend_bias, 0.0]))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.out(self.body(features))
+        skips = []
+        x = features
+        for down in self.down:
+            x = down(x)
+            skips.append(x)
+        x = skips.pop()
+        for up in reversed(self.up):
+            skip = skips.pop()
+            x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            x = up(torch.cat([x, skip], dim=1))
+        return self.out(x)
 
 
 class HintBlend(MVSModel):
@@ -81,17 +117,22 @@ class HintBlend(MVSModel):
     class Config:
         """Attributes:
         network: the MVS network, as a :meth:`MVSModel.config_dict` spec (guided or not).
-        width: channels of the head.
-        blend_bias: the head's initial blend logit (2: ``w = 0.88``, mostly the prior).
-        residual_scale: bound of the log-depth residual ``r`` (0.1: about +-10 %).
+        width: base channels of the head's U-Net.
+        levels: stride-2 levels of the head's U-Net (receptive field about ``2**levels * 10`` px).
+        blend_bias: the head's initial blend logit (6: ``w = 0.998``, the prior).
+        residual_scale: bound of the log-depth residual ``r`` (0.2: about +-20 %).
         prior_sigma: the prior's window scale (``hint_prior``'s ``sigma_factor``).
+        reject_outliers: drop hints that disagree with their neighbours
+            (:func:`mvg.hints.reject_outlier_hints`) before the network and the prior see them.
         """
 
         network: Mapping[str, Any] | None = None
         width: int = 16
-        blend_bias: float = 2.0
-        residual_scale: float = 0.1
+        levels: int = 4
+        blend_bias: float = 6.0
+        residual_scale: float = 0.2
         prior_sigma: float = 0.4
+        reject_outliers: bool = True
 
         def __post_init__(self) -> None:
             if not isinstance(self.network, Mapping) or not isinstance(self.network.get("name"), str):
@@ -101,8 +142,10 @@ class HintBlend(MVSModel):
                 )
             if self.network["name"] in (HintBlend.name, "fallback"):
                 raise ValueError(f"network: expected an MVS network, got {self.network['name']!r}")
-            if self.width < 1:
-                raise ValueError(f"width: expected >= 1, got {self.width}")
+            if self.width < 4 or self.width % 4:
+                raise ValueError(f"width: expected a multiple of 4 (GroupNorm groups), got {self.width}")
+            if not 1 <= self.levels <= 8:
+                raise ValueError(f"levels: expected 1..8, got {self.levels}")
             if not self.residual_scale >= 0:
                 raise ValueError(f"residual_scale: expected >= 0, got {self.residual_scale}")
             if not self.prior_sigma > 0:
@@ -118,38 +161,84 @@ class HintBlend(MVSModel):
         self.network = model_from_config(config.network)
         self.config = dataclasses.replace(config, network=self.network.config_dict())
         self.guidance = self.network.guidance  # the hints' modulation is the network's own
-        # image (3), log prior - log mvs, mvs confidence, hint mask, densities
-        self.head = BlendHead(3 + 1 + 1 + 1 + len(_DENSITY_WINDOWS), config.width, config.blend_bias)
+        self.head = BlendHead(_FEATURES, config.width, config.blend_bias, config.levels)
 
-    def forward(self, batch: Mapping[str, Any]) -> dict[str, Any]:
-        """See :class:`mvg.models.base.MVSModel`; adds ``prior [B,H,W]`` and ``blend [B,H,W]`` (w)."""
-        from mvg.models.guidenet import hint_prior
+    def clean_hints(self, hints: torch.Tensor) -> torch.Tensor:
+        """``[B,1,H,W]`` hints with the outliers dropped (``reject_outliers``; else as they are)."""
+        if not self.config.reject_outliers:
+            return hints
+        from mvg.hints import reject_outlier_hints
 
-        b, _, height, width = check_batch(batch)
-        outputs = dict(self.network(batch))
-        hints = self.hints(batch)
-        if hints is None:
-            return outputs
-        prior, has_hints = hint_prior(hints, sigma_factor=self.config.prior_sigma)
-        if not bool(has_hints.any()):
-            return outputs
-        mvs, confidence = outputs["depth"], outputs["confidence"]
-        tiny = torch.finfo(mvs.dtype).tiny
-        log_mvs = mvs.clamp_min(tiny).log()
-        log_prior = torch.where(has_hints.view(b, 1, 1), prior[:, 0].clamp_min(tiny).log(), log_mvs)
+        return reject_outlier_hints(hints).to(hints.dtype)
+
+    @staticmethod
+    def features(
+        image: torch.Tensor, log_prior: torch.Tensor, log_mvs: torch.Tensor, confidence: torch.Tensor,
+        hints: torch.Tensor, raw_hints: torch.Tensor,
+    ) -> torch.Tensor:  # fmt: skip
+        """The head's input ``[B, _FEATURES, H, W]``: the reference image ``[B,3,H,W]`` (0-1), the log
+        prior and log MVS depth ``[B,H,W]`` (as their clamped difference), the MVS confidence
+        ``[B,H,W]``, the (cleaned) hint mask and its local densities, the hints dropped as outliers
+        (``raw_hints`` ``[B,1,H,W]`` against ``hints``), and the prior's offset from its hints'
+        zeroth-order push-pull fill (where it bends away from the smooth fill: edges, slopes)."""
+        from mvg.models.guidenet import push_pull_fill
+
         valid = hints > 0
-        image = batch["images"][:, 0].to(mvs.dtype)
-        features = torch.cat(
+        dtype = log_mvs.dtype
+        tiny = torch.finfo(dtype).tiny
+        smooth = push_pull_fill(hints, valid)[:, 0].clamp_min(tiny).log()
+        return torch.cat(
             [
                 image - 0.5,
                 (log_prior - log_mvs).clamp(-1.0, 1.0).unsqueeze(1),
-                confidence.to(mvs.dtype).unsqueeze(1),
-                valid.to(mvs.dtype),
-                hint_density(valid).to(mvs.dtype),
+                confidence.to(dtype).unsqueeze(1),
+                valid.to(dtype),
+                ((raw_hints > 0) & ~valid).to(dtype),
+                (log_prior - smooth).clamp(-1.0, 1.0).unsqueeze(1),
+                hint_density(valid).to(dtype),
             ],
             dim=1,
         )
-        logits = self.head(features)
+
+    def forward(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+        """See :class:`mvg.models.base.MVSModel`; adds ``prior [B,H,W]`` and ``blend [B,H,W]`` (w)."""
+        check_batch(batch)
+        raw_hints = self.hints(batch)
+        if raw_hints is None:
+            return dict(self.network(batch))
+        hints = self.clean_hints(raw_hints)
+        outputs = self.network({**batch, "hints": hints})
+        return self.blend(batch["images"][:, 0], raw_hints, hints, outputs)
+
+    def blend(
+        self, image: torch.Tensor, raw_hints: torch.Tensor, hints: torch.Tensor, outputs: Mapping[str, Any]
+    ) -> dict[str, Any]:
+        """The head's step of :meth:`forward`, given the network's ``outputs`` on the cleaned hints.
+
+        Args:
+            image: ``[B,3,H,W]`` reference image (0-1).
+            raw_hints: ``[B,1,H,W]`` the batch's hints; ``hints``: the same after :meth:`clean_hints`.
+            outputs: the network's outputs (``depth``, ``confidence`` ``[B,H,W]``...).
+
+        Returns:
+            ``outputs`` with ``depth``/``confidence``/``stage_depths["1"]`` blended and ``prior``,
+            ``blend`` added; a sample without hints keeps the network's outputs.
+        """
+        from mvg.models.guidenet import hint_prior
+
+        outputs = dict(outputs)
+        mvs, confidence = outputs["depth"], outputs["confidence"]
+        b, height, width = mvs.shape
+        for name, value, channels in (("image", image, 3), ("raw_hints", raw_hints, 1), ("hints", hints, 1)):
+            if tuple(value.shape) != (b, channels, height, width):
+                raise ValueError(f"{name}: expected {[b, channels, height, width]}, got {list(value.shape)}")
+        prior, has_hints = hint_prior(hints, sigma_factor=self.config.prior_sigma)
+        if not bool(has_hints.any()):
+            return outputs
+        tiny = torch.finfo(mvs.dtype).tiny
+        log_mvs = mvs.clamp_min(tiny).log()
+        log_prior = torch.where(has_hints.view(b, 1, 1), prior[:, 0].clamp_min(tiny).log(), log_mvs)
+        logits = self.head(self.features(image.to(mvs.dtype), log_prior, log_mvs, confidence, hints, raw_hints))
         weight = torch.sigmoid(logits[:, 0]) * has_hints.view(b, 1, 1).to(mvs.dtype)
         residual = self.config.residual_scale * torch.tanh(logits[:, 1]) * has_hints.view(b, 1, 1).to(mvs.dtype)
         depth = torch.exp(weight * log_prior + (1.0 - weight) * log_mvs + residual)
@@ -161,7 +250,6 @@ class HintBlend(MVSModel):
             blend=weight,
             stage_depths={**outputs.get("stage_depths", {}), "1": depth},
         )
-        assert tuple(depth.shape) == (b, height, width)
         return outputs
 
     def loss(self, outputs: Mapping[str, Any], batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
