@@ -7,20 +7,22 @@ The network stays frozen, so it runs once per training sample and hint draw, not
 
 1. ``mvg blend --network`` the robust PatchmatchNet: a fresh head (``$MVG_RUNS/rec2/blend0.pt``);
 2. cache: for the first 60 % of the HoloLens sequence (native 352x512, 4 views) and the synthetic
-   256x320 train scenes (5 views), ``--draws`` passes over every sample, each sample with its own
+   256x320 train scenes (5 views), ``--draws`` (``--synth-draws``) passes over every sample, each with its own
    random hint condition (:data:`AUGMENT`: density log-uniform in [0.08 %, 12 %], relative noise up
    to 1.5 %, outliers up to 8 %, uniform or scan-line pattern; fmvg hints, seeds per (seed, pass,
    sample)), the hints cleaned (:meth:`HintBlend.clean_hints`) and the frozen network run on them
    once; stored under ``$MVG_RUNS/rec2/cache`` (resumable);
 3. the head trained on random crops of the cached samples (:meth:`HintBlend.blend`, the code the
-   model runs at inference), L1 on log depth, Adam with a cosine schedule, resumable from
+   model runs at inference), with the model's own loss (:meth:`HintBlend.depth_loss`: a robust
+   log-depth loss at 2 %; L1 had the head trade many near-exact pixels for a few far-off ones and
+   end behind its own prior on ``err_rel_0.02``), Adam with a cosine schedule, resumable from
    ``$MVG_RUNS/rec2/last.pt``;
 4. exported (weights only) to ``checkpoints/recommended.pt``.
 
 Then ``python experiments/density_sweep.py`` measures it against interpolation, the prior and the
 best unguided network.
 
-    python experiments/recommended.py [--draws 3] [--iters 1500] [--no-export]
+    python experiments/recommended.py [--draws 3] [--synth-draws 1] [--iters 900] [--no-export]
 """
 
 from __future__ import annotations
@@ -115,7 +117,6 @@ def random_crop(samples: list[dict], generator: torch.Generator, size: tuple[int
 def train_head(model, samples: list[dict], iters: int, *, batch_size: int, lr: float, seed: int) -> Path:
     """Train ``model.head`` on ``samples``; checkpoints to ``$MVG_RUNS/rec2/last.pt`` (resumed)."""
     from mvg.checkpoint import load_checkpoint, save_checkpoint
-    from mvg.models.common import masked_log_l1
 
     last = OUT / "last.pt"
     optimizer = torch.optim.Adam(model.head.parameters(), lr=lr)
@@ -136,14 +137,14 @@ def train_head(model, samples: list[dict], iters: int, *, batch_size: int, lr: f
         batch = random_crop([samples[i] for i in pick], generator, CROP)
         outputs = model.blend(batch["image"], batch["raw_hints"], batch["hints"],
                               {"depth": batch["depth"], "confidence": batch["confidence"]})  # fmt: skip
-        loss = masked_log_l1(outputs["depth"], batch["gt"], batch["mask"])
+        loss = model.depth_loss(outputs["depth"], batch["gt"], batch["mask"])
         optimizer.zero_grad(set_to_none=True)
         if loss.requires_grad:  # a batch whose crops hold no hint has nothing to train
             loss.backward()
             optimizer.step()
         schedule.step()
         step += 1
-        running += float(loss)
+        running += float(loss.detach())
         if step % 25 == 0 or step == iters:
             log.info("step %d/%d loss %.5f lr %.2e (%.2f s/step)", step, iters, running / 25, schedule.get_last_lr()[0],
                      (time.time() - start) / 25)  # fmt: skip
@@ -167,10 +168,11 @@ def model_config(iters: int, batch_size: int, lr: float, seed: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--draws", type=int, default=3, help="hint draws (passes) per training sample")
-    parser.add_argument("--iters", type=int, default=1500)
+    parser.add_argument("--draws", type=int, default=3, help="hint draws (passes) per HoloLens training sample")
+    parser.add_argument("--synth-draws", type=int, default=1, help="hint draws per synthetic training sample")
+    parser.add_argument("--iters", type=int, default=900)
     parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--lr", type=float, default=5e-4)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cache-only", action="store_true", help="build the cache and stop")
     parser.add_argument("--no-export", action="store_true", help="train only; leave checkpoints/ as it is")
@@ -181,8 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     model, _ = load_model(blend0())
     model.eval()
     samples: list[dict] = []
+    draws = {"hololens": args.draws, "synth": args.synth_draws}
     for name, data in data_configs().items():
-        for draw in range(args.draws):
+        for draw in range(draws[name]):
             samples += torch.load(cache_part(model, name, data, draw), weights_only=False)
     if args.cache_only:
         return 0

@@ -167,3 +167,21 @@ def test_cli_wraps_a_checkpoint_and_training_changes_the_head_only(tmp_path: Pat
     head_keys = [k for k in before if k.startswith("head.") and before[k].is_floating_point()]
     assert network_keys and all(torch.equal(tuned[k], before[k]) for k in network_keys)
     assert any(not torch.equal(tuned[k], before[k]) for k in head_keys)
+
+
+def test_depth_losses_have_their_known_values() -> None:
+    """L1 and robust log-depth losses on hand-set ratios: a pixel off by exactly the scale
+    contributes 1/2, an exact one 0, one far off nearly 1; invalid pixels do not count."""
+    from mvg.models.common import masked_log_l1
+
+    gt = torch.full((1, 1, 4), 2.0)
+    pred = gt * torch.tensor([1.0, math.exp(0.02), math.exp(-2.0), 7.0]).view(1, 1, 4)
+    mask = torch.tensor([[[True, True, True, False]]])
+    assert float(masked_log_l1(pred, gt, mask)) == pytest.approx((0 + 0.02 + 2.0) / 3, rel=1e-5)
+    robust = float(masked_log_l1(pred, gt, mask, scale=0.02))
+    assert robust == pytest.approx((0 + 0.5 + 4.0 / (4.0 + 0.0004)) / 3, rel=1e-5)
+    with pytest.raises(ValueError, match="scale: expected >= 0"):
+        masked_log_l1(pred, gt, mask, scale=-1.0)
+    spec = build_model("mvsnet", guided=True, **OPTIONS).config_dict()
+    with pytest.raises(ValueError, match="loss_scale"):
+        HintBlend.Config(network=spec, loss_scale=-0.1)

@@ -124,6 +124,9 @@ class HintBlend(MVSModel):
         prior_sigma: the prior's window scale (``hint_prior``'s ``sigma_factor``).
         reject_outliers: drop hints that disagree with their neighbours
             (:func:`mvg.hints.reject_outlier_hints`) before the network and the prior see them.
+        loss_scale: the training loss (:func:`mvg.models.common.masked_log_l1`): 0, L1 on log
+            depth; > 0, its robust form at that relative scale (0.02: a smooth count of the
+            pixels ``err_rel_0.02`` counts).
         """
 
         network: Mapping[str, Any] | None = None
@@ -133,6 +136,7 @@ class HintBlend(MVSModel):
         residual_scale: float = 0.2
         prior_sigma: float = 0.4
         reject_outliers: bool = True
+        loss_scale: float = 0.02
 
         def __post_init__(self) -> None:
             if not isinstance(self.network, Mapping) or not isinstance(self.network.get("name"), str):
@@ -150,6 +154,8 @@ class HintBlend(MVSModel):
                 raise ValueError(f"residual_scale: expected >= 0, got {self.residual_scale}")
             if not self.prior_sigma > 0:
                 raise ValueError(f"prior_sigma: expected > 0, got {self.prior_sigma}")
+            if not self.loss_scale >= 0:
+                raise ValueError(f"loss_scale: expected >= 0, got {self.loss_scale}")
             object.__setattr__(self, "network", dict(self.network))
 
     def __init__(self, config: Config, *, guided: bool = True, guidance: GuidanceConfig | None = None) -> None:
@@ -253,13 +259,17 @@ class HintBlend(MVSModel):
         return outputs
 
     def loss(self, outputs: Mapping[str, Any], batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        """L1 on the log depth over valid full-resolution GT (train the head with the network frozen)."""
+        """:meth:`depth_loss` over valid full-resolution GT (train the head with the network frozen)."""
         stages = batch.get("stages")
         if stages is None or "1" not in stages:
             raise KeyError("batch: missing key 'stages'['1'] (full-resolution ground truth, see docs/architecture.md)")
-        loss = masked_log_l1(outputs["depth"], stages["1"]["depth"], stages["1"]["mask"])
+        loss = self.depth_loss(outputs["depth"], stages["1"]["depth"], stages["1"]["mask"])
         value = float(loss.detach())
-        return loss, {"loss_log_l1": value, "loss": value}
+        return loss, {"loss_log_l1" if self.config.loss_scale == 0 else "loss_log_robust": value, "loss": value}
+
+    def depth_loss(self, depth: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The training loss of ``depth`` ``[B,H,W]`` against ``gt`` where ``mask`` (``loss_scale``)."""
+        return masked_log_l1(depth, gt, mask, scale=self.config.loss_scale)
 
 
 def blend_from_checkpoint(path: str | Path, **options: Any) -> tuple[HintBlend, dict[str, Any]]:

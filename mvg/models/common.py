@@ -80,22 +80,34 @@ def masked_smooth_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tenso
     return F.smooth_l1_loss(pred[mask], target[mask].to(pred.dtype), beta=1.0)
 
 
-def masked_log_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def masked_log_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *, scale: float = 0.0) -> torch.Tensor:
     """Mean ``|log pred - log target|`` over valid pixels with ``target > 0``; 0 (with a gradient
     path) when none is valid. A relative error whose gradient does not fade as the error shrinks.
+
+    With ``scale > 0`` the mean of the Geman-McClure ``x^2 / (x^2 + scale^2)`` of ``x = log pred -
+    log target`` instead: about the fraction of pixels off by more than ``scale`` (relative),
+    made smooth, so training spends its gradient on pixels near that tolerance rather than on the
+    few far off it (the metric ``err_rel_0.02`` counts pixels; L1 weighs them by their error).
 
     Args:
         pred, target: ``[B, h, w]``.
         mask: ``[B, h, w]`` bool.
+        scale: 0 (L1) or the robust loss's relative scale (> 0).
     """
     if pred.shape != target.shape or pred.shape != mask.shape:
         raise ValueError(f"pred/target/mask: shapes differ: {list(pred.shape)}, {list(target.shape)}, {list(mask.shape)}")
+    if not scale >= 0:
+        raise ValueError(f"scale: expected >= 0, got {scale}")
     target = target.to(pred)
     mask = mask.to(pred.device).bool() & (target > 0)
     if not bool(mask.any()):
         return pred.sum() * 0.0
     tiny = torch.finfo(pred.dtype).tiny  # a depth of 0 reached by rounding: finite, not -inf
-    return (pred[mask].clamp_min(tiny).log() - target[mask].log()).abs().mean()
+    error = pred[mask].clamp_min(tiny).log() - target[mask].log()
+    if scale == 0:
+        return error.abs().mean()
+    squared = error * error
+    return (squared / (squared + scale * scale)).mean()
 
 
 def stage_loss(
