@@ -17,12 +17,19 @@ The network stays frozen, so it runs once per training sample and hint draw, not
    log-depth loss at 2 %; L1 had the head trade many near-exact pixels for a few far-off ones and
    end behind its own prior on ``err_rel_0.02``), Adam with a cosine schedule, resumable from
    ``$MVG_RUNS/rec2/last.pt``;
-4. exported (weights only) to ``checkpoints/recommended.pt``.
+4. exported (weights only) to ``checkpoints/recommended.pt`` (``--export trained``).
+
+**What ships** (``--export untrained``, the default): the head as built, so the model is the prior
+of the outlier-cleaned hints (``w = 0.998``) and, where no hint exists, the robust PatchmatchNet.
+Trained 900 steps (session 8, ``--export none``), the head did not beat its own prior on held-out
+HoloLens frames (6 test keyframes, ``err_rel_0.02_nonhint``: 0.1 % 0.389 vs 0.372, 0.5 % 0.169 vs
+0.159, lines 0.095 vs 0.095, noisy 0.102 vs 0.101, 3 % 0.053 vs 0.052), and an L1-trained one was
+worse still (3 %: 0.083).
 
 Then ``python experiments/density_sweep.py`` measures it against interpolation, the prior and the
 best unguided network.
 
-    python experiments/recommended.py [--draws 3] [--synth-draws 1] [--iters 900] [--no-export]
+    python experiments/recommended.py [--draws 3] [--synth-draws 1] [--iters 900] [--export untrained|trained|none]
 """
 
 from __future__ import annotations
@@ -175,13 +182,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lr", type=float, default=5e-4)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cache-only", action="store_true", help="build the cache and stop")
-    parser.add_argument("--no-export", action="store_true", help="train only; leave checkpoints/ as it is")
+    parser.add_argument("--export", choices=["trained", "untrained", "none"], default="untrained",
+                        help="what becomes checkpoints/recommended.pt: the trained head, the head as built "
+                             "(no cache, no training; what ships, see the module docs), or nothing")  # fmt: skip
     args = parser.parse_args(argv)
     configure_logging()
     from mvg.checkpoint import load_model
 
     model, _ = load_model(blend0())
     model.eval()
+    dest = REPO / "checkpoints" / "recommended.pt"
+    if args.export == "untrained":  # the head as built: the cleaned hints' prior, the network without hints
+        from mvg.checkpoint import save_checkpoint
+
+        path = save_checkpoint(dest, model, config=model_config(1, args.batch_size, args.lr, args.seed))  # iters >= 1: an untrained run
+        print(f"wrote {path} (untrained head)")
+        return 0
     samples: list[dict] = []
     draws = {"hololens": args.draws, "synth": args.synth_draws}
     for name, data in data_configs().items():
@@ -190,10 +206,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.cache_only:
         return 0
     last = train_head(model, samples, args.iters, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
-    if not args.no_export:
+    if args.export == "trained":
         from runner import Row, export_weights
 
-        path = export_weights(Row(last.parent.name, (), 0), REPO / "checkpoints" / "recommended.pt")
+        path = export_weights(Row(last.parent.name, (), 0), dest)
         print(f"wrote {path}")
     return 0
 

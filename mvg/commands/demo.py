@@ -7,9 +7,10 @@
 
 1. generates a procedural scene with exact depth (:mod:`mvg.data.synth`) into ``OUT/scene``, or
    uses ``--scene SCENE`` (MVSNet layout; metrics need its ``depths/``);
-2. runs the two networks shipped with mvg, ``mvg/checkpoints/demo-none.pt`` (unguided) and
-   ``demo-fmvg.pt`` (guided by filtered multi-view hints), or ``--unguided``/``--guided``, on
-   every view with the same hints;
+2. runs the two networks shipped with mvg, ``mvg/checkpoints/demo-none.pt`` (the upstream
+   DTU-trained PatchmatchNet, unguided) and ``demo-fmvg.pt`` (the recommended model,
+   ``checkpoints/recommended.pt``: guided by filtered multi-view hints), or
+   ``--unguided``/``--guided``, on every view with the same hints;
 3. fuses each network's depth maps into ``OUT/unguided.ply`` and ``OUT/guided.ply``;
 4. writes ``OUT/panels/*.png`` (image, hints, GT, both depths and their errors) and
    ``OUT/metrics.json``, and prints the depth and point-cloud metrics side by side.
@@ -138,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     models = {name: load_model(path, device) for name, path in ckpts.items()}
     guided_model, guided_ckpt = models["fmvg"]
-    if not guided_model.guided or models["none"][0].guided or models["none"][0].name != guided_model.name:
+    base = getattr(guided_model, "network", guided_model)  # a blend: the network inside
+    if not guided_model.guided or models["none"][0].guided or models["none"][0].name != base.name:
         log.warning("the demo checkpoints are not an unguided/guided pair of one network")
     dataset = build_dataset(data_config(args, guided_ckpt, scene_dir))  # the same hints for both
     labels = {"none": "unguided", "fmvg": "guided"}
