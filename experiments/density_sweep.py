@@ -192,23 +192,27 @@ def plot(test_sets: Sequence[str]) -> Path:
     return PLOT
 
 
-#: What the numbers say (session 7; rewrite when the rows change).
+#: What the numbers say (session 8; rewrite when the rows change).
 FINDINGS = """\
-**Where each wins.** On the HoloLens test part every fill of the hints beats every network measured:
-the prior (local plane fits) is best with clean hints from 0.5 % up (3 %: 0.040 against
-interpolation's 0.058 on non-hint pixels; 10 %: 0.019 vs 0.031), since indoor RGB-D scenes are
-mostly planes; interpolation is better when the hints are noisy (0.141 vs 0.186) or on scan lines
-(0.087 vs 0.098), where the plane fits follow the wrong points. Without hints the best network is the
-upstream DTU-trained PatchmatchNet (0.839); ours trained here are worse (0.86-0.90). The candidate
-`recommended` measured here is the hint blend (`experiments/recommended.py`, row `rec-blend`:
-`patchmatchnet-fmvg-dtu-robust.pt` frozen, a blend head trained 250 steps): it is exactly its network
-without hints (0.856, within 2 % of the DTU network), but with hints it stays far behind its own
-prior (3 %: 0.198 vs 0.040; 0.1 %: 0.555 vs 0.311): its head has not learned to ignore the network
-where the network is wrong, so it is **not shipped** and no `checkpoints/recommended.pt` exists yet.
-On the synthetic scenes (sharp depth edges) and ICL-NUIM the two fills are close (3 %: 0.063 /
-0.055 prior vs 0.066 / 0.059 interpolation); the fine-tuned guided PatchmatchNets reach 0.164
-there, the upstream DTU network without hints 0.184. MVS has not yet earned its place against the
-hints on any of these sets at our training scale (a few hundred CPU steps)."""
+**Where each wins.** On the HoloLens test part the recommended model (`checkpoints/recommended.pt`:
+the hints' outlier rejection, their local-plane prior, and the robust DTU-fine-tuned PatchmatchNet
+where no hint exists; `experiments/recommended.py`) is the best guided method at every density from
+0.5 % up (non-hint pixels, 3 %: 0.040 against interpolation's 0.058; 10 %: 0.019 vs 0.031; 0.5 %:
+0.133 vs 0.151), and with sensor-like hints (3 % with 1 % noise and 5 % outliers), where rejecting the
+outliers before anything else sees them takes it from the prior's 0.186 to about 0.087, against
+interpolation's 0.141. Indoor RGB-D scenes are mostly planes, which the plane fits reproduce and a
+Delaunay interpolation cuts across. It is **not** yet 0.8x interpolation at 0.1 % and 0.5 % (0.94x,
+0.88x: with 180 hints on a 352x512 frame the fill is guessing between them, and the DTU-trained
+network, right on 14 % of the pixels without hints, cannot correct it), nor on scan lines (the
+plane fits' window follows the mean hint spacing, much finer than the 16-row gap between lines, so
+between lines it falls back to the zeroth-order fill). Without hints it is its network exactly
+(0.856, 1.02x the upstream DTU PatchmatchNet's 0.839). A blend head trained 900 steps on cached
+network outputs (robust loss; L1 was worse) did not beat the untrained head, which takes the prior,
+on held-out frames, so the untrained one ships. The same ordering holds on the synthetic scenes
+(sharp depth edges: 3 % 0.063 vs interpolation 0.066, 0.5 % 0.155 vs 0.163, noisy 0.109 vs 0.128)
+and on ICL-NUIM (3 % 0.054 vs 0.059, 0.5 % 0.124 vs 0.126), with smaller margins; without hints,
+there, the robust network fine-tuned on HoloLens is worse than the upstream DTU one (synthetic 0.244
+vs 0.184, ICL 0.475 vs 0.432)."""
 
 
 def _shown(path: Path) -> str:
@@ -233,9 +237,10 @@ def report(test_sets: Sequence[str], unguided: Path, recommended: Path) -> int:
     write_results_section(FULL_SECTION, body)
     short = f"HoloLens test part (352x512), `err_rel_0.02_nonhint`:\n\n{table(test_sets[0], 'err_rel_0.02_nonhint')}\n\n"
     short += f"![error against density](images/{PLOT.name})\n\n"
-    short += ("Every fill of the hints beats every network measured; the prior wins with clean hints, interpolation "
-              "with noisy ones. Full tables and why: [results/density.md](results/density.md); "
-              "`python experiments/density_sweep.py`.")
+    short += ("The recommended model (cleaned hints, their plane-fit prior, a guided PatchmatchNet without hints) beats "
+              "interpolation from 0.5 % up and with noisy hints, but not by the 0.8x targeted at 0.1-0.5 % nor on "
+              "scan lines; no network output beats the hints' own fill yet. Full tables and why: "
+              "[results/density.md](results/density.md); `python experiments/density_sweep.py`.")
     write_results_section(SECTION, short)
     return 0
 
