@@ -534,7 +534,8 @@ def _reject_outliers_one(
         if len(v) <= neighbors:
             break
         log_depth = np.log(out[v, u].astype(np.float64))
-        _, index = cKDTree(np.stack([v, u], 1)).query(np.stack([v, u], 1), neighbors + 1)
+        pixels = np.stack([v, u], 1)
+        _, index = cKDTree(pixels).query(pixels, neighbors + 1)
         around = log_depth[index[:, 1:]]  # [N, neighbors]: the nearest other hints
         median = np.median(around, axis=1)
         spread = np.median(np.abs(around - median[:, None]), axis=1)
@@ -569,7 +570,7 @@ def reject_outlier_hints(
     ``neighbors`` hints are returned as they are.
 
     On the HoloLens test frames (3 % fmvg hints with 1 % noise and 5 % outliers) it takes the
-    error rate of the hints' linear interpolation from 0.141 to 0.080 (``err_rel_0.02`` on
+    error rate of the hints' linear interpolation from 0.141 to 0.078 (``err_rel_0.02`` on
     non-hint pixels), and changes exact hints little (docs/results/density.md).
 
     Args:
