@@ -192,11 +192,12 @@ def plot(test_sets: Sequence[str]) -> Path:
     return PLOT
 
 
-#: What the numbers say (session 8; rewrite when the rows change).
+#: What the numbers say (sessions 8-9; rewrite when the rows change).
 FINDINGS = """\
 **Where each wins.** On the HoloLens test part the recommended model (`checkpoints/recommended.pt`:
-the hints' outlier rejection, their local-plane prior, and the robust DTU-fine-tuned PatchmatchNet
-where no hint exists; `experiments/recommended.py`) is the best guided method at every density from
+the hints' outlier rejection, their local-plane prior, the robust DTU-fine-tuned PatchmatchNet
+under it, and the upstream DTU PatchmatchNet for samples without hints; `experiments/recommended.py`)
+is the best guided method at every density from
 0.5 % up (non-hint pixels, 3 %: 0.040 against interpolation's 0.058; 10 %: 0.019 vs 0.031; 0.5 %:
 0.133 vs 0.151), and with sensor-like hints (3 % with 1 % noise and 5 % outliers), where rejecting the
 outliers before anything else sees them takes it from the prior's 0.186 to about 0.087, against
@@ -205,14 +206,16 @@ Delaunay interpolation cuts across. It is **not** yet 0.8x interpolation at 0.1 
 0.88x: with 180 hints on a 352x512 frame the fill is guessing between them, and the DTU-trained
 network, right on 14 % of the pixels without hints, cannot correct it), nor on scan lines (the
 plane fits' window follows the mean hint spacing, much finer than the 16-row gap between lines, so
-between lines it falls back to the zeroth-order fill). Without hints it is its network exactly
-(0.856, 1.02x the upstream DTU PatchmatchNet's 0.839). A blend head trained 900 steps on cached
+between lines it falls back to the zeroth-order fill; taking the Delaunay interpolation where the
+window's hints are nearly collinear gained 7 % there and lost at every uniform density, session 9).
+Without hints it is the upstream DTU PatchmatchNet exactly (0.839; the robust network it used
+before, session 8, had 0.856). A blend head trained 900 steps on cached
 network outputs (robust loss; L1 was worse) did not beat the untrained head, which takes the prior,
 on held-out frames, so the untrained one ships. The same ordering holds on the synthetic scenes
 (sharp depth edges: 3 % 0.063 vs interpolation 0.066, 0.5 % 0.155 vs 0.163, noisy 0.109 vs 0.128)
-and on ICL-NUIM (3 % 0.054 vs 0.059, 0.5 % 0.124 vs 0.126), with smaller margins; without hints,
-there, the robust network fine-tuned on HoloLens is worse than the upstream DTU one (synthetic 0.244
-vs 0.184, ICL 0.475 vs 0.432)."""
+and on ICL-NUIM (3 % 0.054 vs 0.059, 0.5 % 0.124 vs 0.126), with smaller margins (the 0.8x targets
+at 0.5 % and with noisy hints are missed there too); without hints it matches the DTU network there
+as well (synthetic 0.184, ICL 0.432; the robust network fine-tuned on HoloLens had 0.244 and 0.475)."""
 
 
 def _shown(path: Path) -> str:
@@ -237,7 +240,7 @@ def report(test_sets: Sequence[str], unguided: Path, recommended: Path) -> int:
     write_results_section(FULL_SECTION, body)
     short = f"HoloLens test part (352x512), `err_rel_0.02_nonhint`:\n\n{table(test_sets[0], 'err_rel_0.02_nonhint')}\n\n"
     short += f"![error against density](images/{PLOT.name})\n\n"
-    short += ("The recommended model (cleaned hints, their plane-fit prior, a guided PatchmatchNet without hints) beats "
+    short += ("The recommended model (cleaned hints, their plane-fit prior, the upstream DTU PatchmatchNet without hints) beats "
               "interpolation from 0.5 % up and with noisy hints, but not by the 0.8x targeted at 0.1-0.5 % nor on "
               "scan lines; no network output beats the hints' own fill yet. Full tables and why: "
               "[results/density.md](results/density.md); `python experiments/density_sweep.py`.")

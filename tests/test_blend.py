@@ -55,6 +55,35 @@ def test_without_hints_it_is_the_network_to_the_bit() -> None:
     assert model.guidance == net.guidance
 
 
+def test_around_a_fallback_samples_without_hints_get_the_unguided_network() -> None:
+    from mvg.models.fallback import HintFallback
+
+    batch = make_batch(3, height=32, width=48, num_depths=16, hint_density=0.08)
+    hints = batch["hints"].clone()
+    hints[1] = 0.0
+    batch = with_hints(batch, hints)
+    guided = build("mvsnet", seed=0, guided=True, **OPTIONS).eval()
+    unguided = build("mvsnet", seed=1, guided=False, **OPTIONS).eval()
+    config = HintFallback.Config(guided_model=guided.config_dict(), unguided_model=unguided.config_dict())
+    fallback = HintFallback(config)
+    fallback.guided_net.load_state_dict(guided.state_dict())
+    fallback.unguided_net.load_state_dict(unguided.state_dict())
+    model = _blend(fallback.eval())
+    with torch.no_grad():
+        got = model(batch)
+        alone = unguided(select_samples(batch, torch.tensor([1]), 3))
+        assert torch.equal(got["depth"][1], alone["depth"][0])
+        # With hints: the guided network's depth, blended with the prior (w = sigmoid(6)).
+        index = torch.tensor([0, 2])
+        clean = model.clean_hints(model.hints(batch))
+        net = guided(select_samples({**batch, "hints": clean}, index, 3))["depth"]
+        prior = hint_prior(clean[index])[0][:, 0]
+        w = torch.sigmoid(torch.tensor(6.0))
+        want = torch.exp(w * prior.log() + (1 - w) * net.log())
+        torch.testing.assert_close(got["depth"][index], want, rtol=1e-4, atol=0)
+    assert model.guidance == guided.guidance
+
+
 def test_the_untrained_head_is_the_fixed_log_blend() -> None:
     batch = make_batch(2, height=32, width=48, num_depths=16, hint_density=0.08)
     net = build("mvsnet", seed=0, guided=True, **OPTIONS).eval()
@@ -128,9 +157,9 @@ def test_hint_density_counts_hints_in_windows() -> None:
 def test_config_errors_name_the_argument() -> None:
     with pytest.raises(ValueError, match="network: expected a model spec"):
         build_model("hint_blend", guided=True)
-    fallback_like = {"name": "fallback", "guided": True, "config": {}}
-    with pytest.raises(ValueError, match="expected an MVS network"):
-        HintBlend.Config(network=fallback_like)
+    blend_like = {"name": "hint_blend", "guided": True, "config": {}}
+    with pytest.raises(ValueError, match="expected an MVS network or a fallback"):
+        HintBlend.Config(network=blend_like)
     spec = build_model("mvsnet", guided=True, **OPTIONS).config_dict()
     with pytest.raises(ValueError, match="residual_scale"):
         HintBlend.Config(network=spec, residual_scale=-1.0)

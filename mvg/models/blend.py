@@ -116,7 +116,9 @@ class HintBlend(MVSModel):
     @dataclasses.dataclass(frozen=True)
     class Config:
         """Attributes:
-        network: the MVS network, as a :meth:`MVSModel.config_dict` spec (guided or not).
+        network: the MVS network, as a :meth:`MVSModel.config_dict` spec (guided or not), or a
+            :class:`mvg.models.fallback.HintFallback` (a guided network, and an unguided one for the
+            samples without hints).
         width: base channels of the head's U-Net.
         levels: stride-2 levels of the head's U-Net (receptive field about ``2**levels * 10`` px).
         blend_bias: the head's initial blend logit (6: ``w = 0.998``, the prior).
@@ -144,8 +146,8 @@ class HintBlend(MVSModel):
                     "network: expected a model spec (a mapping with 'name', 'guided', 'guidance', 'config'; "
                     f"`mvg blend --network CKPT` builds one), got {self.network!r}"
                 )
-            if self.network["name"] in (HintBlend.name, "fallback"):
-                raise ValueError(f"network: expected an MVS network, got {self.network['name']!r}")
+            if self.network["name"] == HintBlend.name:
+                raise ValueError(f"network: expected an MVS network or a fallback, got {self.network['name']!r}")
             if self.width < 4 or self.width % 4:
                 raise ValueError(f"width: expected a multiple of 4 (GroupNorm groups), got {self.width}")
             if not 1 <= self.levels <= 8:
