@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvg.baselines import BASELINES, build_baseline, interpolate_hints, prior_hints
+from mvg.baselines import BASELINES, bilateral_fill, build_baseline, interpolate_hints, prior_hints
 from mvg.cli import main
 from test_train import TINY_OPTIONS, VIEWS, make_tiny_scene
 
@@ -76,6 +76,10 @@ def test_baselines_have_the_call_interface_of_a_network(dtype) -> None:
 
     hints, hull = _plane_hints()
     batch = {"hints": torch.from_numpy(np.stack([hints, np.zeros_like(hints)]))[:, None].to(dtype)}
+    image = np.random.default_rng(3).random((3, HEIGHT, WIDTH))
+    batch["images"] = torch.from_numpy(image)[None, None].expand(2, VIEWS, 3, HEIGHT, WIDTH).to(dtype)
+    fills = {"interpolation": interpolate_hints, "prior": prior_hints,
+             "bilateral": lambda h: bilateral_fill(h, image.astype(dtype_np(dtype)))}  # fmt: skip
     for name in BASELINES:
         baseline = build_baseline(name).eval()
         assert baseline.name == name and baseline.guided and not list(baseline.parameters())
@@ -85,17 +89,22 @@ def test_baselines_have_the_call_interface_of_a_network(dtype) -> None:
         assert out["stage_depths"]["1"] is out["depth"]
         assert torch.equal(out["confidence"], torch.tensor([1.0, 0.0], dtype=dtype)[:, None, None].expand(2, HEIGHT, WIDTH))
         assert not out["depth"][1].any(), name  # no hints: no depth
-        expected = interpolate_hints(hints) if name == "interpolation" else prior_hints(hints)
-        np.testing.assert_allclose(out["depth"][0].numpy(), expected, rtol=1e-6, err_msg=name)
+        np.testing.assert_allclose(out["depth"][0].numpy(), fills[name](hints), rtol=1e-6, err_msg=name)
     prior = build_baseline("prior")(batch)["depth"]
     assert torch.equal(prior.float(), hint_prior(batch["hints"].float())[0][:, 0])  # the GuideNet prior, reused
     # the prior of a plane: close on average (a window without three hints falls back to push-pull)
     assert float((prior[0] - torch.from_numpy(_plane()).to(dtype))[torch.from_numpy(hull)].abs().mean()) < 0.01
 
 
+def dtype_np(dtype: torch.dtype) -> type:
+    return np.float64 if dtype == torch.float64 else np.float32
+
+
 def test_baseline_errors() -> None:
-    with pytest.raises(ValueError, match=r"baseline: expected one of \['interpolation', 'prior'\], got 'cubic'"):
+    with pytest.raises(ValueError, match=r"baseline: expected one of \['bilateral', 'interpolation', 'prior'\], got 'cubic'"):
         build_baseline("cubic")
+    with pytest.raises(ValueError, match=r"batch\['images'\]: the bilateral baseline needs the \[B, V, 3, H, W\] images"):
+        build_baseline("bilateral")({"hints": torch.ones(1, 1, 4, 4)})
     baseline = build_baseline("interpolation")
     with pytest.raises(ValueError, match=r"needs batch\['hints'\]"):
         baseline({"images": torch.zeros(1, 2, 3, 4, 4)})
@@ -202,7 +211,7 @@ def test_reconstruct_with_a_baseline(workspace, tmp_path) -> None:
     [
         ("both", r"--ckpt/--baseline: give a checkpoint or a baseline, not both"),
         ("neither", r"--ckpt: expected a checkpoint .* \(or --baseline NAME"),
-        ("unknown", r"--baseline: expected one of \['interpolation', 'prior'\], got 'cubic'"),
+        ("unknown", r"--baseline: expected one of \['bilateral', 'interpolation', 'prior'\], got 'cubic'"),
         ("guidance_none", r"guidance: the interpolation baseline fills hints, so it needs a hint mode .* got 'none'"),
         ("guidance_missing", r"guidance: .* got nothing \(there is no checkpoint to inherit it from\)"),
         ("density_missing", r"density: the prior baseline needs the hint density \(--density"),
@@ -256,3 +265,68 @@ def test_experiments_table2_uses_the_package_fills() -> None:
         sys.path.remove(experiments)
         for name in {"runner", "table2"} - loaded:  # as test_table2 expects to find them
             sys.modules.pop(name, None)
+
+
+# --- the bilateral fill -------------------------------------------------------------------------
+
+
+def _bilateral_by_hand(hints: np.ndarray, image: np.ndarray, spatial: float, color: float, ridge: float) -> np.ndarray:
+    """The fill of one pixel at a time from every hint (``neighbors`` = all of them): weighted
+    least squares of ``depth = a + b (u_q - u_p) / s + c (v_q - v_p) / s`` with the slope
+    penalty ``ridge (b^2 + c^2)`` (weights normalised to sum 1), clamped to the hints' range."""
+    height, width = hints.shape
+    v, u = np.nonzero(hints > 0)
+    s = np.sqrt(height * width / len(v))
+    out = np.empty((height, width))
+    for pv in range(height):
+        for pu in range(width):
+            d2 = (v - pv) ** 2 + (u - pu) ** 2
+            c2 = ((image[:, v, u] - image[:, pv, pu][:, None]) ** 2).sum(0)
+            w = np.exp(-0.5 * d2 / (spatial * s) ** 2 - 0.5 * c2 / color**2) + 1e-12
+            w = w / w.sum()
+            a = np.stack([np.ones(len(v)), (u - pu) / s, (v - pv) / s], 1)
+            lhs = (a * w[:, None]).T @ a + ridge * np.diag([0.0, 1.0, 1.0])
+            out[pv, pu] = np.linalg.solve(lhs, (a * w[:, None]).T @ hints[v, u])[0]
+    out = np.clip(out, hints[v, u].min(), hints[v, u].max())
+    return np.where(hints > 0, hints, out)
+
+
+def test_bilateral_fill_matches_a_pixel_by_pixel_reference() -> None:
+    rng = np.random.default_rng(0)
+    height, width = 9, 11
+    hints = np.zeros((height, width), np.float32)
+    rows, cols = rng.integers(0, height, 10), rng.integers(0, width, 10)
+    hints[rows, cols] = rng.uniform(1.0, 3.0, 10)
+    image = rng.random((3, height, width)).astype(np.float32)
+    n = int((hints > 0).sum())
+    got = bilateral_fill(hints, image, neighbors=n, spatial=0.5, color=0.3, ridge=0.05, chunk=7)
+    np.testing.assert_allclose(got, _bilateral_by_hand(hints, image, 0.5, 0.3, 0.05), rtol=2e-6)
+
+
+def test_bilateral_fill_is_exact_on_a_plane_and_keeps_a_depth_step_at_a_colour_edge() -> None:
+    hints, hull = _plane_hints()
+    flat = np.full((3, HEIGHT, WIDTH), 0.5, np.float32)
+    np.testing.assert_allclose(bilateral_fill(hints, flat, ridge=0.0)[hull], _plane()[hull], rtol=1e-5)
+    # two walls, 1 and 2 units away, meeting at column 16, one dark and one bright; hints every 4 px
+    depth = np.where(np.arange(WIDTH) < 16, 1.0, 2.0)[None].repeat(HEIGHT, 0).astype(np.float32)
+    image = np.where(depth == 1.0, 0.1, 0.9)[None].repeat(3, 0).astype(np.float32)
+    hints = np.zeros_like(depth)
+    hints[1::4, 1::4] = depth[1::4, 1::4]
+    fill = bilateral_fill(hints, image)
+    np.testing.assert_allclose(fill, depth, rtol=1e-6)  # no pixel mixes the walls
+    assert np.abs(interpolate_hints(hints) - depth).max() > 0.2  # which a colour-blind fill does
+    np.testing.assert_array_equal(bilateral_fill(np.zeros_like(depth), image), np.zeros_like(depth))
+    one = np.zeros_like(depth)
+    one[3, 3] = 1.5
+    np.testing.assert_array_equal(bilateral_fill(one, image), np.full_like(depth, 1.5))
+
+
+def test_bilateral_fill_errors_name_the_argument() -> None:
+    hints, image = np.ones((4, 5), np.float32), np.zeros((3, 4, 5), np.float32)
+    with pytest.raises(ValueError, match=r"image: expected \[3, 4, 5\]"):
+        bilateral_fill(hints, image[:, :3])
+    with pytest.raises(ValueError, match=r"hints: expected an \[H, W\] map"):
+        bilateral_fill(hints[None], image)
+    for name, value in (("neighbors", 0), ("spatial", 0.0), ("color", -1.0), ("ridge", -0.1), ("chunk", 0)):
+        with pytest.raises(ValueError, match=f"{name}: expected"):
+            bilateral_fill(hints, image, **{name: value})

@@ -36,11 +36,17 @@ def _blend(network: torch.nn.Module, **options) -> HintBlend:
     return model.eval()
 
 
-def test_without_hints_it_is_the_network_to_the_bit() -> None:
+def _mixed_batch() -> dict:
+    """Three samples; the middle one without hints."""
     batch = make_batch(3, height=32, width=48, num_depths=16, hint_density=0.08)
     hints = batch["hints"].clone()
     hints[1] = 0.0
-    batch = with_hints(batch, hints)
+    return with_hints(batch, hints)
+
+
+def test_without_hints_it_is_the_network_to_the_bit() -> None:
+    batch = _mixed_batch()
+    hints = batch["hints"]
     net = build("mvsnet", seed=0, guided=True, **OPTIONS).eval()
     model = _blend(net)
     with torch.no_grad():
@@ -58,10 +64,7 @@ def test_without_hints_it_is_the_network_to_the_bit() -> None:
 def test_around_a_fallback_samples_without_hints_get_the_unguided_network() -> None:
     from mvg.models.fallback import HintFallback
 
-    batch = make_batch(3, height=32, width=48, num_depths=16, hint_density=0.08)
-    hints = batch["hints"].clone()
-    hints[1] = 0.0
-    batch = with_hints(batch, hints)
+    batch = _mixed_batch()
     guided = build("mvsnet", seed=0, guided=True, **OPTIONS).eval()
     unguided = build("mvsnet", seed=1, guided=False, **OPTIONS).eval()
     config = HintFallback.Config(guided_model=guided.config_dict(), unguided_model=unguided.config_dict())
@@ -84,14 +87,20 @@ def test_around_a_fallback_samples_without_hints_get_the_unguided_network() -> N
     assert model.guidance == guided.guidance
 
 
-def test_the_untrained_head_is_the_fixed_log_blend() -> None:
+@pytest.mark.parametrize("kind", ["plane", "bilateral"])
+def test_the_untrained_head_is_the_fixed_log_blend(kind: str) -> None:
+    from mvg.baselines import bilateral_prior
+
     batch = make_batch(2, height=32, width=48, num_depths=16, hint_density=0.08)
     net = build("mvsnet", seed=0, guided=True, **OPTIONS).eval()
-    model = _blend(net, blend_bias=1.5, reject_outliers=False)
+    model = _blend(net, blend_bias=1.5, reject_outliers=False, prior=kind)
     with torch.no_grad():
         got = model(batch)
         mvs = net(batch)["depth"]
-    prior = hint_prior(batch["hints"])[0][:, 0]
+    if kind == "plane":
+        prior = hint_prior(batch["hints"])[0][:, 0]
+    else:
+        prior = bilateral_prior(batch["hints"], batch["images"][:, 0])[0][:, 0]
     w = 1.0 / (1.0 + math.exp(-1.5))
     expected = torch.exp(w * prior.log() + (1 - w) * mvs.log())
     torch.testing.assert_close(got["depth"], expected, rtol=1e-5, atol=0)
@@ -161,6 +170,8 @@ def test_config_errors_name_the_argument() -> None:
     with pytest.raises(ValueError, match="expected an MVS network or a fallback"):
         HintBlend.Config(network=blend_like)
     spec = build_model("mvsnet", guided=True, **OPTIONS).config_dict()
+    with pytest.raises(ValueError, match="prior: expected 'plane' or 'bilateral', got 'cubic'"):
+        HintBlend.Config(network=spec, prior="cubic")
     with pytest.raises(ValueError, match="residual_scale"):
         HintBlend.Config(network=spec, residual_scale=-1.0)
     with pytest.raises(ValueError, match="width: expected a multiple of 4"):

@@ -25,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="checkpoint to write (atomically)")
     parser.add_argument("--width", type=int, default=16, help="base channels of the blend head's U-Net (a multiple of 4)")
     parser.add_argument("--levels", type=int, default=4, help="stride-2 levels of the blend head's U-Net")
+    parser.add_argument("--prior", choices=["plane", "bilateral"], default="plane",
+                        help="the hints' dense prior: local plane fits, or plane fits weighted by colour similarity")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from mvg.checkpoint import save_checkpoint
     from mvg.models.blend import blend_from_checkpoint, blend_run_config
 
-    model, ckpt = blend_from_checkpoint(args.network, width=args.width, levels=args.levels)
+    model, ckpt = blend_from_checkpoint(args.network, width=args.width, levels=args.levels, prior=args.prior)
     config = blend_run_config(ckpt.get("config"), model, args.out.with_suffix(""))
     path = save_checkpoint(args.out, model, config=config, extra={"blend_of": str(args.network)})
     print(f"checkpoint: {path} ({model.network.name} blended with its hints' prior; head untrained)")

@@ -5,7 +5,7 @@
     mvg eval --ckpt run/last.pt --data DIR [--layout mvsnet|rgbd --poses cam_from_world|world_from_cam
              --depth-scale 1000 --guidance fmvg --density 0.03 --seed 0 --views 3 --split test
              --limit N --json metrics.json --save preds/]
-    mvg eval --baseline interpolation|prior --guidance fmvg --density 0.03 --data DIR [same options]
+    mvg eval --baseline interpolation|prior|bilateral --guidance fmvg --density 0.03 --data DIR [same options]
 
 Hint mode, density, views and seed default to the values the checkpoint was trained with. A
 baseline (:mod:`mvg.baselines`: the hints filled without a network) has no checkpoint to inherit
@@ -61,8 +61,9 @@ def add_baseline_argument(parser: argparse.ArgumentParser, when: str) -> None:
     parser.add_argument(
         "--baseline", default=None, metavar="NAME",
         help=f"{when}: the hints filled without a network, 'interpolation' (linear over their Delaunay "
-        "triangulation, nearest outside its hull) or 'prior' (GuideNet's output=prior hint prior); "
-        "needs --guidance and --density",
+        "triangulation, nearest outside its hull), 'prior' (GuideNet's output=prior hint prior) or "
+        "'bilateral' (plane fits to each pixel's nearest hints, weighted by distance and colour "
+        "similarity); needs --guidance and --density",
     )  # fmt: skip
 
 

@@ -4,7 +4,7 @@
 
     mvg reconstruct --scene SCENE [--ckpt CKPT --guidance fmvg --density 0.03 --out DIR
                     --min-views 3 --min-confidence 0.8 --max-reproj-error 1 --max-rel-depth-error 0.01]
-    mvg reconstruct --scene SCENE --baseline interpolation|prior --guidance fmvg --density 0.03 [...]
+    mvg reconstruct --scene SCENE --baseline interpolation|prior|bilateral --guidance fmvg --density 0.03 [...]
 
 Without ``--ckpt`` the guided demo network shipped with mvg (``mvg/checkpoints/demo-fmvg.pt``)
 is used; ``--baseline NAME`` uses a no-network baseline of :mod:`mvg.baselines` instead (the

@@ -9,7 +9,9 @@ MVS network (``network``, guided or not) and does, per sample:
 1. drops the hints that disagree with their neighbours (:func:`mvg.hints.reject_outlier_hints`,
    ``reject_outliers``): sensor outliers would otherwise spread through both the prior and the
    network's modulation;
-2. runs the network on the cleaned hints and computes their prior;
+2. runs the network on the cleaned hints and computes their prior (``prior``: local plane fits, or
+   ``bilateral``, plane fits weighted by colour similarity in the reference image, which the
+   recommended model uses);
 3. a small U-Net head sees the reference image, the two depths, the network's confidence, the hint
    mask with its local densities, the dropped hints, and the prior's bend away from a smooth fill,
    and outputs per pixel
@@ -123,7 +125,12 @@ class HintBlend(MVSModel):
         levels: stride-2 levels of the head's U-Net (receptive field about ``2**levels * 10`` px).
         blend_bias: the head's initial blend logit (6: ``w = 0.998``, the prior).
         residual_scale: bound of the log-depth residual ``r`` (0.2: about +-20 %).
-        prior_sigma: the prior's window scale (``hint_prior``'s ``sigma_factor``).
+        prior: the hints' dense prior: ``"plane"``, local plane fits
+            (:func:`mvg.models.guidenet.hint_prior`), or ``"bilateral"``, plane fits to each pixel's
+            nearest hints weighted by distance and colour similarity in the reference image
+            (:func:`mvg.baselines.bilateral_prior`: sharper across colour edges when hints are
+            sparse; CPU).
+        prior_sigma: the ``"plane"`` prior's window scale (``hint_prior``'s ``sigma_factor``).
         reject_outliers: drop hints that disagree with their neighbours
             (:func:`mvg.hints.reject_outlier_hints`) before the network and the prior see them.
         loss_scale: the training loss (:func:`mvg.models.common.masked_log_l1`): 0, L1 on log
@@ -136,6 +143,7 @@ class HintBlend(MVSModel):
         levels: int = 4
         blend_bias: float = 6.0
         residual_scale: float = 0.2
+        prior: str = "plane"
         prior_sigma: float = 0.4
         reject_outliers: bool = True
         loss_scale: float = 0.02
@@ -154,6 +162,8 @@ class HintBlend(MVSModel):
                 raise ValueError(f"levels: expected 1..8, got {self.levels}")
             if not self.residual_scale >= 0:
                 raise ValueError(f"residual_scale: expected >= 0, got {self.residual_scale}")
+            if self.prior not in ("plane", "bilateral"):
+                raise ValueError(f"prior: expected 'plane' or 'bilateral', got {self.prior!r}")
             if not self.prior_sigma > 0:
                 raise ValueError(f"prior_sigma: expected > 0, got {self.prior_sigma}")
             if not self.loss_scale >= 0:
@@ -232,15 +242,13 @@ class HintBlend(MVSModel):
             ``outputs`` with ``depth``/``confidence``/``stage_depths["1"]`` blended and ``prior``,
             ``blend`` added; a sample without hints keeps the network's outputs.
         """
-        from mvg.models.guidenet import hint_prior
-
         outputs = dict(outputs)
         mvs, confidence = outputs["depth"], outputs["confidence"]
         b, height, width = mvs.shape
         for name, value, channels in (("image", image, 3), ("raw_hints", raw_hints, 1), ("hints", hints, 1)):
             if tuple(value.shape) != (b, channels, height, width):
                 raise ValueError(f"{name}: expected {[b, channels, height, width]}, got {list(value.shape)}")
-        prior, has_hints = hint_prior(hints, sigma_factor=self.config.prior_sigma)
+        prior, has_hints = self.prior(image, hints)
         if not bool(has_hints.any()):
             return outputs
         tiny = torch.finfo(mvs.dtype).tiny
@@ -259,6 +267,17 @@ class HintBlend(MVSModel):
             stage_depths={**outputs.get("stage_depths", {}), "1": depth},
         )
         return outputs
+
+    def prior(self, image: torch.Tensor, hints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The hints' dense prior (``prior``): ``image`` ``[B,3,H,W]`` (0-1), ``hints`` ``[B,1,H,W]``
+        -> ``(prior [B,1,H,W], has_hints [B] bool)``."""
+        if self.config.prior == "bilateral":
+            from mvg.baselines import bilateral_prior
+
+            return bilateral_prior(hints, image)
+        from mvg.models.guidenet import hint_prior
+
+        return hint_prior(hints, sigma_factor=self.config.prior_sigma)
 
     def loss(self, outputs: Mapping[str, Any], batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         """:meth:`depth_loss` over valid full-resolution GT (train the head with the network frozen)."""
