@@ -187,15 +187,16 @@ def test_eval_baseline_metrics_and_keys_match_a_checkpoint_run(workspace, tmp_pa
     assert 0 < metrics["err_rel_0.02"] < metrics["err_rel_0.02_nonhint"] < 1  # hints themselves are exact
 
 
-def test_reconstruct_with_a_baseline(workspace, tmp_path) -> None:
+@pytest.mark.parametrize("name", ["prior", "bilateral"])
+def test_reconstruct_with_a_baseline(workspace, tmp_path, name: str) -> None:
     from mvg.data.io import read_pfm
     from mvg.fusion import read_ply
 
     scene, out = workspace["scene"], tmp_path / "rec"
-    args = ["reconstruct", "--scene", str(scene), "--baseline", "prior", *HINTS, "--out", str(out)]
+    args = ["reconstruct", "--scene", str(scene), "--baseline", name, *HINTS, "--out", str(out)]
     assert main([*args, "--min-views", "1", "--json", str(tmp_path / "rec.json")]) == 0
     saved = tmp_path / "eval"
-    assert main(["eval", "--baseline", "prior", "--data", str(scene), *HINTS, "--save", str(saved)]) == 0
+    assert main(["eval", "--baseline", name, "--data", str(scene), *HINTS, "--save", str(saved)]) == 0
     for view_id in range(VIEWS):  # the depth maps of eval, confidence 1
         depth = read_pfm(out / "depth_est" / f"{view_id:08d}.pfm")
         np.testing.assert_array_equal(depth, read_pfm(saved / scene.name / "depth_est" / f"{view_id:08d}.pfm"))
