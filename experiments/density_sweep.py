@@ -273,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 wanted = args.conditions or SET_CONDITIONS[name]
                 for condition in ("d0",) if method == "unguided" else wanted:
-                    if condition == "d0" and method in ("interpolation", "prior", "bilateral"):
+                    if condition == "d0" and srcs[method][0] == "--baseline":  # a fill of no hints is nothing
                         continue
                     run_one(method, srcs[method], name, data[name], condition)
     return report(args.sets, args.unguided, args.recommended)

@@ -185,30 +185,27 @@ class HintBaseline(nn.Module):
             raise ValueError(f"batch: the {self.name} baseline needs batch['hints'] [B, 1, H, W] (a guided dataset)")
         if hints.dim() != 4 or hints.shape[1] != 1 or not hints.is_floating_point():
             raise ValueError(f"batch['hints']: expected a floating-point [B, 1, H, W] tensor, got {hints.dtype} {list(hints.shape)}")
-        images = None
-        if self.name == "bilateral":
-            images = batch.get("images")
-            if not isinstance(images, torch.Tensor) or images.dim() != 5 or images.shape[2] != 3:
-                got = list(images.shape) if isinstance(images, torch.Tensor) else type(images).__name__
-                raise ValueError(f"batch['images']: the bilateral baseline needs the [B, V, 3, H, W] images, got {got}")
-            images = images[:, 0]
         # a fill of measured depths: no reduced precision even when the caller autocasts
         with torch.autocast(device_type=hints.device.type, enabled=False), torch.no_grad():
-            depth = self._fill(hints.float(), images)
+            depth = self._fill(hints.float(), batch)
         has_hints = (torch.isfinite(hints) & (hints > 0)).flatten(1).any(dim=1)
         depth = depth.to(hints.dtype)
         confidence = has_hints[:, None, None].to(hints.dtype).expand_as(depth).contiguous()
         return {"depth": depth, "confidence": confidence, "stage_depths": {"1": depth}}
 
-    def _fill(self, hints: torch.Tensor, images: torch.Tensor | None) -> torch.Tensor:
-        """``[B,1,H,W]`` float32 hints (and ``[B,3,H,W]`` reference images for ``bilateral``) ->
+    def _fill(self, hints: torch.Tensor, batch: Mapping[str, Any]) -> torch.Tensor:
+        """``[B,1,H,W]`` float32 hints (and for ``bilateral`` the reference images of ``batch``) ->
         ``[B,H,W]`` float32 dense depth on their device."""
         if self.name == "prior":
             from mvg.models.guidenet import hint_prior
 
             return hint_prior(hints)[0][:, 0]
         if self.name == "bilateral":
-            return bilateral_prior(hints, images)[0][:, 0]
+            images = batch.get("images")
+            if not isinstance(images, torch.Tensor) or images.dim() != 5 or images.shape[2] != 3:
+                got = list(images.shape) if isinstance(images, torch.Tensor) else type(images).__name__
+                raise ValueError(f"batch['images']: the bilateral baseline needs the [B, V, 3, H, W] images, got {got}")
+            return bilateral_prior(hints, images[:, 0])[0][:, 0]
         maps = hints[:, 0].cpu().numpy()
         dense = np.stack([interpolate_hints(m) for m in maps])
         return torch.from_numpy(dense).to(hints.device)

@@ -79,7 +79,7 @@ def test_baselines_have_the_call_interface_of_a_network(dtype) -> None:
     image = np.random.default_rng(3).random((3, HEIGHT, WIDTH))
     batch["images"] = torch.from_numpy(image)[None, None].expand(2, VIEWS, 3, HEIGHT, WIDTH).to(dtype)
     fills = {"interpolation": interpolate_hints, "prior": prior_hints,
-             "bilateral": lambda h: bilateral_fill(h, image.astype(dtype_np(dtype)))}  # fmt: skip
+             "bilateral": lambda h: bilateral_fill(h, image.astype(np.float32))}  # fmt: skip
     for name in BASELINES:
         baseline = build_baseline(name).eval()
         assert baseline.name == name and baseline.guided and not list(baseline.parameters())
@@ -94,10 +94,6 @@ def test_baselines_have_the_call_interface_of_a_network(dtype) -> None:
     assert torch.equal(prior.float(), hint_prior(batch["hints"].float())[0][:, 0])  # the GuideNet prior, reused
     # the prior of a plane: close on average (a window without three hints falls back to push-pull)
     assert float((prior[0] - torch.from_numpy(_plane()).to(dtype))[torch.from_numpy(hull)].abs().mean()) < 0.01
-
-
-def dtype_np(dtype: torch.dtype) -> type:
-    return np.float64 if dtype == torch.float64 else np.float32
 
 
 def test_baseline_errors() -> None:
