@@ -2,16 +2,17 @@
 (``checkpoints/patchmatchnet-fmvg-dtu-robust.pt``, fine-tuned from the upstream DTU weights) blended
 per pixel with its hints' dense prior by a trained U-Net head (:class:`mvg.models.blend.HintBlend`:
 outlier hints dropped first, then ``log depth = w log prior + (1 - w) log mvs + r``; the prior is
-``bilateral``, plane fits to each pixel's nearest hints weighted by colour similarity, since
-session 9: :func:`mvg.baselines.bilateral_fill`); a sample
+``bilateral_mvs`` (session 10): plane fits to each pixel's nearest hints weighted by similarity in
+colour and in the network's own depth, :func:`mvg.baselines.bilateral_fill` with
+:data:`mvg.baselines.BILATERAL_MVS`, so the network shows the prior where depth edges are); a sample
 without hints goes to the upstream DTU-trained PatchmatchNet (``checkpoints/patchmatchnet-dtu.pt``),
 the best unguided network the project has (the robust one is 2-33 % worse without hints).
 
 The network stays frozen, so it runs once per training sample and hint draw, not once per step:
 
 1. ``mvg fallback`` the two networks (``$MVG_RUNS/rec2/fallback.pt``: the robust guided one for
-   samples with hints, the DTU one for samples without), then ``mvg blend --prior bilateral
-   --network`` it: a fresh head (``$MVG_RUNS/rec2/blend0-bilateral.pt``);
+   samples with hints, the DTU one for samples without), then ``mvg blend --prior bilateral_mvs
+   --network`` it: a fresh head (``$MVG_RUNS/rec2/blend0-bilateral_mvs.pt``);
 2. cache: for the first 60 % of the HoloLens sequence (native 352x512, 4 views) and the synthetic
    256x320 train scenes (5 views), ``--draws`` (``--synth-draws``) passes over every sample, each with its own
    random hint condition (:data:`AUGMENT`: density log-uniform in [0.08 %, 12 %], relative noise up
@@ -26,7 +27,7 @@ The network stays frozen, so it runs once per training sample and hint draw, not
 4. exported (weights only) to ``checkpoints/recommended.pt`` (``--export trained``).
 
 **What ships** (``--export untrained``, the default): the head as built, so the model is the
-bilateral prior of the outlier-cleaned hints (``w = 0.998``) and, where no hint exists, the DTU
+``bilateral_mvs`` prior of the outlier-cleaned hints (``w = 0.998``) and, where no hint exists, the DTU
 PatchmatchNet. Trained 900 steps (session 8, ``--export none``, with the plane prior), the head did
 not beat its own prior on held-out
 HoloLens frames (6 test keyframes, ``err_rel_0.02_nonhint``: 0.1 % 0.389 vs 0.372, 0.5 % 0.169 vs
@@ -63,6 +64,7 @@ OUT = RUNS / "rec2"
 AUGMENT = {"density": (0.0008, 0.12), "noise": (0.0, 0.015), "outliers": (0.0, 0.08),
            "patterns": ("uniform", "uniform", "lines")}  # fmt: skip
 CROP = (192, 256)
+PRIOR = "bilateral_mvs"  # the blend's dense prior (mvg.models.blend.PRIORS)
 
 
 def data_configs() -> dict[str, object]:
@@ -88,9 +90,9 @@ def network() -> Path:
 
 
 def blend0() -> Path:
-    path = OUT / "blend0-bilateral.pt"
+    path = OUT / f"blend0-{PRIOR}.pt"
     if not path.is_file():
-        _mvg(["blend", "--prior", "bilateral", "--network", str(network()), "--out", str(path)], 2)
+        _mvg(["blend", "--prior", PRIOR, "--network", str(network()), "--out", str(path)], 2)
     return path
 
 

@@ -46,6 +46,30 @@ BASELINES: dict[str, str] = {
 #: ``spatial`` 0.3 suits sparse uniform hints best, 0.5 scan lines; colour 0.1-0.3 all within 1 %.
 BILATERAL = {"neighbors": 12, "spatial": 0.4, "color": 0.15, "ridge": 1e-2}
 
+#: :func:`bilateral_fill`'s setting with an MVS network's depth as a further ``guide`` (the prior
+#: of the recommended model, ``HintBlend`` ``prior="bilateral_mvs"``), chosen on the same 8
+#: keyframes (session 10): the guide's depth edges let the fill reach farther (``spatial`` 0.5),
+#: and colours averaged over 5x5 pixels weigh less noisily than one pixel's.
+BILATERAL_MVS = {**BILATERAL, "spatial": 0.5, "color_window": 5, "guide_sigma": 0.07}
+
+
+def box_mean(image: np.ndarray, window: int) -> np.ndarray:
+    """``[C,H,W]`` mean of ``image`` ``[C,H,W]`` over the ``window x window`` box around each pixel
+    (odd ``window``), clipped to the image (border pixels average fewer values). Float64."""
+    image = np.asarray(image, np.float64)
+    r = window // 2
+    total = np.pad(image, ((0, 0), (1, 0), (1, 0))).cumsum(1).cumsum(2)
+    count = np.pad(np.ones(image.shape[1:]), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+    height, width = image.shape[1:]
+    top, bottom = np.clip(np.arange(height) - r, 0, height), np.clip(np.arange(height) + r + 1, 0, height)
+    left, right = np.clip(np.arange(width) - r, 0, width), np.clip(np.arange(width) + r + 1, 0, width)
+
+    def box(s: np.ndarray) -> np.ndarray:
+        rows = s[..., bottom, :] - s[..., top, :]
+        return rows[..., right] - rows[..., left]
+
+    return box(total) / box(count)
+
 
 def bilateral_fill(
     hints: np.ndarray,
@@ -55,16 +79,27 @@ def bilateral_fill(
     spatial: float = BILATERAL["spatial"],
     color: float = BILATERAL["color"],
     ridge: float = BILATERAL["ridge"],
+    color_window: int = 1,
+    guide: np.ndarray | None = None,
+    guide_sigma: float = BILATERAL_MVS["guide_sigma"],
     chunk: int = 1 << 15,
 ) -> np.ndarray:
     """``[H,W]`` dense depth from the ``[H,W]`` sparse ``hints`` (0 = none) and the ``[3,H,W]``
     ``image`` (0-1) of the same view: at every pixel ``p``, the value at ``p`` of the plane (depth
     over pixel offsets) fitted by weighted least squares to its ``neighbors`` nearest hints ``q``,
     with weights ``exp(-|q - p|^2 / (2 (spatial s)^2)) exp(-|c_q - c_p|^2 / (2 color^2))`` (``s``
-    the mean hint spacing ``sqrt(H W / n)``, ``c`` the RGB colour) and the slopes (in units of
-    ``s``) pulled towards 0 by ``ridge``; clamped to the range of the hints; hint pixels keep their
-    value. Zeros without hints, the hint's value with one. Float32; pixels in chunks of ``chunk``
-    (memory ``O(chunk * neighbors)``)."""
+    the mean hint spacing ``sqrt(H W / n)``, ``c`` the RGB colour, averaged over the
+    ``color_window`` box around the pixel: :func:`box_mean`) and the slopes (in units of ``s``)
+    pulled towards 0 by ``ridge``; clamped to the range of the hints; hint pixels keep their value.
+    Zeros without hints, the hint's value with one. Float32; pixels in chunks of ``chunk`` (memory
+    ``O(chunk * neighbors)``).
+
+    ``guide``: an optional ``[H,W]`` depth map of the same view (e.g. an MVS network's), whose depth
+    edges the fill should follow too: each weight is further multiplied by
+    ``exp(-(ln g_q - ln g_p)^2 / (2 guide_sigma^2))`` where both guide depths are valid (finite,
+    ``> 0``; a pair with an invalid one keeps its weight). Only its relative changes matter, so a
+    guide that is wrong in scale or by tens of per cent still separates a foreground from what lies
+    behind it."""
     from scipy.spatial import cKDTree
 
     hints, image = np.asarray(hints), np.asarray(image)
@@ -75,7 +110,13 @@ def bilateral_fill(
     for name, value in (("neighbors", neighbors), ("chunk", chunk)):
         if not (isinstance(value, int) and value >= 1):
             raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
-    for name, value in (("spatial", spatial), ("color", color)):
+    if not (isinstance(color_window, int) and color_window >= 1 and color_window % 2):
+        raise ValueError(f"color_window: expected an odd integer >= 1, got {color_window!r}")
+    if guide is not None:
+        guide = np.asarray(guide)
+        if guide.shape != hints.shape:
+            raise ValueError(f"guide: expected an [H, W] depth map of the hints' shape {list(hints.shape)}, got {list(guide.shape)}")
+    for name, value in (("spatial", spatial), ("color", color), ("guide_sigma", guide_sigma)):
         if not value > 0:
             raise ValueError(f"{name}: expected > 0, got {value!r}")
     if not ridge >= 0:
@@ -87,8 +128,14 @@ def bilateral_fill(
         return np.zeros(hints.shape, np.float32)
     values = hints[v, u].astype(np.float64)
     spacing = np.sqrt(height * width / len(v))
-    colours = np.moveaxis(image, 0, -1).reshape(-1, 3).astype(np.float64)
+    smooth = box_mean(image, color_window) if color_window > 1 else image
+    colours = np.moveaxis(smooth, 0, -1).reshape(-1, 3).astype(np.float64)
     hint_colours = colours[v * width + u]
+    if guide is not None:
+        guide = guide.astype(np.float64).reshape(-1)
+        guide_ok = np.isfinite(guide) & (guide > 0)
+        log_guide = np.log(np.where(guide_ok, guide, 1.0))
+        hint_log_guide, hint_guide_ok = log_guide[v * width + u], guide_ok[v * width + u]
     k = min(neighbors, len(v))
     tree = cKDTree(np.stack([v, u], 1))
     out = np.empty(height * width, np.float64)
@@ -98,7 +145,12 @@ def bilateral_fill(
         dist, idx = tree.query(np.stack([pv, pu], 1), k)
         dist, idx = dist.reshape(len(pixels), k), idx.reshape(len(pixels), k)
         colour_gap = ((hint_colours[idx] - colours[pixels][:, None]) ** 2).sum(-1)
-        weight = np.exp(-0.5 * (dist / (spatial * spacing)) ** 2 - 0.5 * colour_gap / color**2) + 1e-12
+        exponent = -0.5 * (dist / (spatial * spacing)) ** 2 - 0.5 * colour_gap / color**2
+        if guide is not None:
+            both = hint_guide_ok[idx] & guide_ok[pixels][:, None]
+            guide_gap = np.where(both, hint_log_guide[idx] - log_guide[pixels][:, None], 0.0)
+            exponent -= 0.5 * (guide_gap / guide_sigma) ** 2
+        weight = np.exp(exponent) + 1e-12
         weight /= weight.sum(1, keepdims=True)
         design = np.stack([np.ones_like(dist), (u[idx] - pu[:, None]) / spacing, (v[idx] - pv[:, None]) / spacing], -1)
         system = np.einsum("nk,nki,nkj->nij", weight, design, design)
@@ -110,18 +162,24 @@ def bilateral_fill(
     return np.where(valid, hints, dense).astype(np.float32)
 
 
-def bilateral_prior(hints: torch.Tensor, images: torch.Tensor, **options: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`bilateral_fill` of a batch: ``hints`` ``[B,1,H,W]``, ``images`` ``[B,3,H,W]`` (0-1)
-    -> ``(prior [B,1,H,W], has_hints [B] bool)`` in ``hints``' dtype and device (0 in a sample
-    without hints), like :func:`mvg.models.guidenet.hint_prior`. No gradients."""
+def bilateral_prior(
+    hints: torch.Tensor, images: torch.Tensor, guide: torch.Tensor | None = None, **options: Any
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`bilateral_fill` of a batch: ``hints`` ``[B,1,H,W]``, ``images`` ``[B,3,H,W]`` (0-1),
+    optionally a ``guide`` depth ``[B,H,W]`` -> ``(prior [B,1,H,W], has_hints [B] bool)`` in
+    ``hints``' dtype and device (0 in a sample without hints), like
+    :func:`mvg.models.guidenet.hint_prior`. No gradients."""
     if hints.dim() != 4 or hints.shape[1] != 1 or not hints.is_floating_point():
         raise ValueError(f"hints: expected a floating-point [B, 1, H, W] tensor, got {hints.dtype} {list(hints.shape)}")
     b, _, height, width = hints.shape
     if tuple(images.shape) != (b, 3, height, width):
         raise ValueError(f"images: expected {[b, 3, height, width]}, got {list(images.shape)}")
+    if guide is not None and tuple(guide.shape) != (b, height, width):
+        raise ValueError(f"guide: expected {[b, height, width]} depth, got {list(guide.shape)}")
     maps = hints.detach()[:, 0].float().cpu().numpy()
     pictures = images.detach().float().cpu().numpy()
-    dense = np.stack([bilateral_fill(m, p, **options) for m, p in zip(maps, pictures)])
+    guides = [None] * b if guide is None else list(guide.detach().float().cpu().numpy())
+    dense = np.stack([bilateral_fill(m, p, guide=g, **options) for m, p, g in zip(maps, pictures, guides)])
     prior = torch.from_numpy(dense)[:, None].to(device=hints.device, dtype=hints.dtype)
     return prior, (torch.isfinite(hints) & (hints > 0)).flatten(1).any(dim=1)
 

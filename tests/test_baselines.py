@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvg.baselines import BASELINES, bilateral_fill, build_baseline, interpolate_hints, prior_hints
+from mvg.baselines import BASELINES, bilateral_fill, bilateral_prior, box_mean, build_baseline, interpolate_hints, prior_hints
 from mvg.cli import main
 from test_train import TINY_OPTIONS, VIEWS, make_tiny_scene
 
@@ -267,10 +267,24 @@ def test_experiments_table2_uses_the_package_fills() -> None:
 # --- the bilateral fill -------------------------------------------------------------------------
 
 
-def _bilateral_by_hand(hints: np.ndarray, image: np.ndarray, spatial: float, color: float, ridge: float) -> np.ndarray:
+def _box_by_hand(image: np.ndarray, window: int) -> np.ndarray:
+    """The mean of the image's pixels in the window around each pixel, those inside the image."""
+    r, (_, height, width) = window // 2, image.shape
+    out = np.empty(image.shape)
+    for y in range(height):
+        for x in range(width):
+            out[:, y, x] = image[:, max(y - r, 0) : y + r + 1, max(x - r, 0) : x + r + 1].mean(axis=(1, 2))
+    return out
+
+
+def _bilateral_by_hand(
+    hints: np.ndarray, image: np.ndarray, spatial: float, color: float, ridge: float,
+    guide: np.ndarray | None = None, guide_sigma: float = 1.0,
+) -> np.ndarray:  # fmt: skip
     """The fill of one pixel at a time from every hint (``neighbors`` = all of them): weighted
     least squares of ``depth = a + b (u_q - u_p) / s + c (v_q - v_p) / s`` with the slope
-    penalty ``ridge (b^2 + c^2)`` (weights normalised to sum 1), clamped to the hints' range."""
+    penalty ``ridge (b^2 + c^2)`` (weights normalised to sum 1), clamped to the hints' range;
+    with a ``guide``, each weight also times the Gaussian of the log-guide gap where both are > 0."""
     height, width = hints.shape
     v, u = np.nonzero(hints > 0)
     s = np.sqrt(height * width / len(v))
@@ -279,7 +293,12 @@ def _bilateral_by_hand(hints: np.ndarray, image: np.ndarray, spatial: float, col
         for pu in range(width):
             d2 = (v - pv) ** 2 + (u - pu) ** 2
             c2 = ((image[:, v, u] - image[:, pv, pu][:, None]) ** 2).sum(0)
-            w = np.exp(-0.5 * d2 / (spatial * s) ** 2 - 0.5 * c2 / color**2) + 1e-12
+            w = np.exp(-0.5 * d2 / (spatial * s) ** 2 - 0.5 * c2 / color**2)
+            if guide is not None:
+                for i in range(len(v)):
+                    if guide[v[i], u[i]] > 0 and guide[pv, pu] > 0:
+                        w[i] *= np.exp(-0.5 * (np.log(guide[v[i], u[i]] / guide[pv, pu]) / guide_sigma) ** 2)
+            w = w + 1e-12
             w = w / w.sum()
             a = np.stack([np.ones(len(v)), (u - pu) / s, (v - pv) / s], 1)
             lhs = (a * w[:, None]).T @ a + ridge * np.diag([0.0, 1.0, 1.0])
@@ -298,6 +317,37 @@ def test_bilateral_fill_matches_a_pixel_by_pixel_reference() -> None:
     n = int((hints > 0).sum())
     got = bilateral_fill(hints, image, neighbors=n, spatial=0.5, color=0.3, ridge=0.05, chunk=7)
     np.testing.assert_allclose(got, _bilateral_by_hand(hints, image, 0.5, 0.3, 0.05), rtol=2e-6)
+
+
+def test_bilateral_fill_with_a_guide_and_a_colour_window_matches_the_reference() -> None:
+    rng = np.random.default_rng(1)
+    height, width = 8, 10
+    hints = np.zeros((height, width), np.float32)
+    hints[rng.integers(0, height, 9), rng.integers(0, width, 9)] = rng.uniform(1.0, 3.0, 9)
+    image = rng.random((3, height, width)).astype(np.float32)
+    guide = rng.uniform(0.5, 4.0, (height, width)).astype(np.float32)
+    guide[2, :4] = 0.0  # no guide depth there: those pairs keep their weight
+    guide[5, 5] = np.nan
+    n = int((hints > 0).sum())
+    got = bilateral_fill(hints, image, neighbors=n, spatial=0.6, color=0.4, ridge=0.02, color_window=3,
+                         guide=guide, guide_sigma=0.3, chunk=5)  # fmt: skip
+    want = _bilateral_by_hand(hints, _box_by_hand(image.astype(np.float64), 3), 0.6, 0.4, 0.02, np.nan_to_num(guide), 0.3)
+    np.testing.assert_allclose(got, want, rtol=2e-6)
+    np.testing.assert_allclose(box_mean(image, 5), _box_by_hand(image.astype(np.float64), 5), rtol=1e-12)
+    np.testing.assert_array_equal(box_mean(image, 1), image)
+
+
+def test_bilateral_fill_follows_the_depth_edges_of_its_guide() -> None:
+    """Two walls of the same colour: only the guide (here the true depth off by a factor 1.3, as a
+    network wrong in scale) tells them apart, and with it the fill keeps them apart."""
+    depth = np.where(np.arange(WIDTH) < 16, 1.0, 2.0)[None].repeat(HEIGHT, 0).astype(np.float32)
+    grey = np.full((3, HEIGHT, WIDTH), 0.5, np.float32)
+    hints = np.zeros_like(depth)
+    hints[1::4, 1::4] = depth[1::4, 1::4]
+    guided = bilateral_fill(hints, grey, guide=1.3 * depth, guide_sigma=0.07)
+    np.testing.assert_allclose(guided, depth, rtol=1e-6)
+    assert np.abs(bilateral_fill(hints, grey) - depth).max() > 0.2  # colour alone mixes the walls
+    np.testing.assert_array_equal(bilateral_fill(hints, grey, guide=np.zeros_like(depth)), bilateral_fill(hints, grey))
 
 
 def test_bilateral_fill_is_exact_on_a_plane_and_keeps_a_depth_step_at_a_colour_edge() -> None:
@@ -324,6 +374,11 @@ def test_bilateral_fill_errors_name_the_argument() -> None:
         bilateral_fill(hints, image[:, :3])
     with pytest.raises(ValueError, match=r"hints: expected an \[H, W\] map"):
         bilateral_fill(hints[None], image)
-    for name, value in (("neighbors", 0), ("spatial", 0.0), ("color", -1.0), ("ridge", -0.1), ("chunk", 0)):
+    for name, value in (("neighbors", 0), ("spatial", 0.0), ("color", -1.0), ("ridge", -0.1), ("chunk", 0),
+                        ("color_window", 4), ("guide_sigma", 0.0)):  # fmt: skip
         with pytest.raises(ValueError, match=f"{name}: expected"):
             bilateral_fill(hints, image, **{name: value})
+    with pytest.raises(ValueError, match=r"guide: expected an \[H, W\] depth map of the hints' shape \[4, 5\]"):
+        bilateral_fill(hints, image, guide=hints[:3])
+    with pytest.raises(ValueError, match=r"guide: expected \[1, 4, 5\] depth"):
+        bilateral_prior(torch.ones(1, 1, 4, 5), torch.zeros(1, 3, 4, 5), guide=torch.ones(1, 1, 4, 5))

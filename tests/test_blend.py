@@ -87,9 +87,9 @@ def test_around_a_fallback_samples_without_hints_get_the_unguided_network() -> N
     assert model.guidance == guided.guidance
 
 
-@pytest.mark.parametrize("kind", ["plane", "bilateral"])
+@pytest.mark.parametrize("kind", ["plane", "bilateral", "bilateral_mvs"])
 def test_the_untrained_head_is_the_fixed_log_blend(kind: str) -> None:
-    from mvg.baselines import bilateral_prior
+    from mvg.baselines import BILATERAL_MVS, bilateral_prior
 
     batch = make_batch(2, height=32, width=48, num_depths=16, hint_density=0.08)
     net = build("mvsnet", seed=0, guided=True, **OPTIONS).eval()
@@ -99,8 +99,11 @@ def test_the_untrained_head_is_the_fixed_log_blend(kind: str) -> None:
         mvs = net(batch)["depth"]
     if kind == "plane":
         prior = hint_prior(batch["hints"])[0][:, 0]
-    else:
+    elif kind == "bilateral":
         prior = bilateral_prior(batch["hints"], batch["images"][:, 0])[0][:, 0]
+    else:  # the network's depth guides the prior
+        prior = bilateral_prior(batch["hints"], batch["images"][:, 0], guide=mvs, **BILATERAL_MVS)[0][:, 0]
+        assert not torch.equal(prior, bilateral_prior(batch["hints"], batch["images"][:, 0], **BILATERAL_MVS)[0][:, 0])
     w = 1.0 / (1.0 + math.exp(-1.5))
     expected = torch.exp(w * prior.log() + (1 - w) * mvs.log())
     torch.testing.assert_close(got["depth"], expected, rtol=1e-5, atol=0)
@@ -170,7 +173,7 @@ def test_config_errors_name_the_argument() -> None:
     with pytest.raises(ValueError, match="expected an MVS network or a fallback"):
         HintBlend.Config(network=blend_like)
     spec = build_model("mvsnet", guided=True, **OPTIONS).config_dict()
-    with pytest.raises(ValueError, match="prior: expected 'plane' or 'bilateral', got 'cubic'"):
+    with pytest.raises(ValueError, match=r"prior: expected one of \['plane', 'bilateral', 'bilateral_mvs'\], got 'cubic'"):
         HintBlend.Config(network=spec, prior="cubic")
     with pytest.raises(ValueError, match="residual_scale"):
         HintBlend.Config(network=spec, residual_scale=-1.0)

@@ -1,7 +1,7 @@
 """The shipped recommended model (checkpoints/recommended.pt) on hand-built scenes.
 
-Known answers: it is a hint blend (bilateral prior) around a guided PatchmatchNet with the upstream
-DTU PatchmatchNet for samples without hints, under 10 MB, evaluated with fmvg hints and 4 views by default; without
+Known answers: it is a hint blend (bilateral prior guided by the network's depth) around a guided
+PatchmatchNet with the upstream DTU PatchmatchNet for samples without hints, under 10 MB, evaluated with fmvg hints and 4 views by default; without
 hints it is exactly ``checkpoints/patchmatchnet-dtu.pt`` (to the bit); on a scene of
 planes (:func:`test_models_variance.make_sample`) its depth off the hints is at least as good as
 the hints' own linear interpolation, and a hint moved far off its plane does not change it.
@@ -41,7 +41,7 @@ def test_what_it_is() -> None:
     assert CHECKPOINT.stat().st_size < 10 * 2**20
     ckpt = load_checkpoint(CHECKPOINT)
     assert ckpt["model"]["name"] == "hint_blend"
-    assert ckpt["model"]["config"]["prior"] == "bilateral"
+    assert ckpt["model"]["config"]["prior"] == "bilateral_mvs"
     network = ckpt["model"]["config"]["network"]
     assert network["name"] == "fallback"
     guided, unguided = network["config"]["guided_model"], network["config"]["unguided_model"]

@@ -25,8 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="checkpoint to write (atomically)")
     parser.add_argument("--width", type=int, default=16, help="base channels of the blend head's U-Net (a multiple of 4)")
     parser.add_argument("--levels", type=int, default=4, help="stride-2 levels of the blend head's U-Net")
-    parser.add_argument("--prior", choices=["plane", "bilateral"], default="plane",
-                        help="the hints' dense prior: local plane fits, or plane fits weighted by colour similarity")  # fmt: skip
+    parser.add_argument("--prior", choices=["plane", "bilateral", "bilateral_mvs"], default="plane",
+                        help="the hints' dense prior (mvg.models.blend.PRIORS): local plane fits; plane fits weighted "
+                             "by colour similarity; the same weighted also by similarity in the network's depth")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:

@@ -9,9 +9,10 @@ MVS network (``network``, guided or not) and does, per sample:
 1. drops the hints that disagree with their neighbours (:func:`mvg.hints.reject_outlier_hints`,
    ``reject_outliers``): sensor outliers would otherwise spread through both the prior and the
    network's modulation;
-2. runs the network on the cleaned hints and computes their prior (``prior``: local plane fits, or
-   ``bilateral``, plane fits weighted by colour similarity in the reference image, which the
-   recommended model uses);
+2. runs the network on the cleaned hints and computes their prior (``prior``: local plane fits;
+   ``bilateral``, plane fits weighted by colour similarity in the reference image; or
+   ``bilateral_mvs``, weighted also by similarity in the network's depth, which the recommended
+   model uses: there the network tells the prior where depth edges are);
 3. a small U-Net head sees the reference image, the two depths, the network's confidence, the hint
    mask with its local densities, the dropped hints, and the prior's bend away from a smooth fill,
    and outputs per pixel
@@ -44,6 +45,13 @@ from torch import nn
 
 from mvg.models.base import MVSModel, check_batch, wrapper_run_config
 from mvg.models.common import masked_log_l1
+
+#: The dense priors of :attr:`HintBlend.Config.prior`.
+PRIORS: dict[str, str] = {
+    "plane": "local plane fits to the hints",
+    "bilateral": "plane fits to each pixel's nearest hints, weighted by distance and colour similarity",
+    "bilateral_mvs": "the same, weighted also by similarity in the network's depth",
+}
 from mvg.models.layers import ConvBnReLU
 from mvg.modulation import GuidanceConfig
 
@@ -129,7 +137,10 @@ class HintBlend(MVSModel):
             (:func:`mvg.models.guidenet.hint_prior`), or ``"bilateral"``, plane fits to each pixel's
             nearest hints weighted by distance and colour similarity in the reference image
             (:func:`mvg.baselines.bilateral_prior`: sharper across colour edges when hints are
-            sparse; CPU).
+            sparse; CPU), or ``"bilateral_mvs"``, the same also weighted by how close the MVS
+            network's depth at the hint is to its depth at the pixel (relative changes only, so a
+            network wrong in scale still shows where a foreground ends;
+            :data:`mvg.baselines.BILATERAL_MVS`).
         prior_sigma: the ``"plane"`` prior's window scale (``hint_prior``'s ``sigma_factor``).
         reject_outliers: drop hints that disagree with their neighbours
             (:func:`mvg.hints.reject_outlier_hints`) before the network and the prior see them.
@@ -162,8 +173,8 @@ class HintBlend(MVSModel):
                 raise ValueError(f"levels: expected 1..8, got {self.levels}")
             if not self.residual_scale >= 0:
                 raise ValueError(f"residual_scale: expected >= 0, got {self.residual_scale}")
-            if self.prior not in ("plane", "bilateral"):
-                raise ValueError(f"prior: expected 'plane' or 'bilateral', got {self.prior!r}")
+            if self.prior not in PRIORS:
+                raise ValueError(f"prior: expected one of {list(PRIORS)}, got {self.prior!r}")
             if not self.prior_sigma > 0:
                 raise ValueError(f"prior_sigma: expected > 0, got {self.prior_sigma}")
             if not self.loss_scale >= 0:
@@ -248,7 +259,7 @@ class HintBlend(MVSModel):
         for name, value, channels in (("image", image, 3), ("raw_hints", raw_hints, 1), ("hints", hints, 1)):
             if tuple(value.shape) != (b, channels, height, width):
                 raise ValueError(f"{name}: expected {[b, channels, height, width]}, got {list(value.shape)}")
-        prior, has_hints = self.prior(image, hints)
+        prior, has_hints = self.prior(image, hints, mvs)
         if not bool(has_hints.any()):
             return outputs
         tiny = torch.finfo(mvs.dtype).tiny
@@ -268,9 +279,18 @@ class HintBlend(MVSModel):
         )
         return outputs
 
-    def prior(self, image: torch.Tensor, hints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The hints' dense prior (``prior``): ``image`` ``[B,3,H,W]`` (0-1), ``hints`` ``[B,1,H,W]``
-        -> ``(prior [B,1,H,W], has_hints [B] bool)``."""
+    def prior(
+        self, image: torch.Tensor, hints: torch.Tensor, mvs: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The hints' dense prior (``prior``): ``image`` ``[B,3,H,W]`` (0-1), ``hints`` ``[B,1,H,W]``,
+        the network's depth ``mvs`` ``[B,H,W]`` (needed by ``"bilateral_mvs"``) -> ``(prior
+        [B,1,H,W], has_hints [B] bool)``."""
+        if self.config.prior == "bilateral_mvs":
+            from mvg.baselines import BILATERAL_MVS, bilateral_prior
+
+            if mvs is None:
+                raise ValueError("mvs: the 'bilateral_mvs' prior needs the network's [B, H, W] depth")
+            return bilateral_prior(hints, image, guide=mvs, **BILATERAL_MVS)
         if self.config.prior == "bilateral":
             from mvg.baselines import bilateral_prior
 
