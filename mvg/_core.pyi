@@ -53,4 +53,19 @@ def filter_hints(
     return_source: bool,
     num_threads: int | None,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int32] | None]: ...
+class FillSettings(TypedDict):
+    neighbors: int
+    spatial: float
+    color: float
+    ridge: float
+    color_window: int
+    guide_sigma: float
+
+def bilateral_fill(
+    hints: npt.NDArray[np.float32],  # [B, H, W]
+    image: npt.NDArray[np.float32],  # [B, C, H, W]
+    guide: npt.NDArray[np.float32] | None,  # [B, H, W]
+    settings: FillSettings,
+    num_threads: int | None,
+) -> npt.NDArray[np.float32]: ...  # [B, H, W]
 def derive_seed(seed: int, indices: list[int]) -> int: ...

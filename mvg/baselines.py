@@ -16,8 +16,8 @@ Names (:data:`BASELINES`):
   (:func:`mvg.models.guidenet.hint_prior`: local plane fits, push-pull fill where no hint is near),
   computed on the hints' device;
 - ``bilateral``: per pixel, a plane fitted to its nearest hints weighted by their distance and by
-  how close their colour in the reference image is to the pixel's (:func:`bilateral_fill`; scipy
-  and numpy, on the CPU): depth edges mostly follow colour edges, so a fill that does not average
+  how close their colour in the reference image is to the pixel's (:func:`mvg.hints.bilateral_fill`,
+  in the Rust core, on the CPU): depth edges mostly follow colour edges, so a fill that does not average
   across them is sharper where hints are sparse. It also reads ``batch["images"]``.
 
 The confidence is 1 everywhere in a sample with at least one hint and 0 in a sample without (its
@@ -34,6 +34,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from mvg.hints import BILATERAL, bilateral_fill
+
 #: The baselines, ``name: one-line description``.
 BASELINES: dict[str, str] = {
     "interpolation": "hints linearly interpolated over their Delaunay triangulation, nearest hint outside its hull",
@@ -41,125 +43,12 @@ BASELINES: dict[str, str] = {
     "bilateral": "plane fits to each pixel's nearest hints, weighted by distance and colour similarity",
 }
 
-#: :func:`bilateral_fill`'s defaults, chosen on the first 8 of the 25 HoloLens test keyframes
-#: (fmvg hints at 0.1 %, 0.5 %, 3 % and 3 % on scan lines; session 9, ``err_rel_0.02_nonhint``):
-#: ``spatial`` 0.3 suits sparse uniform hints best, 0.5 scan lines; colour 0.1-0.3 all within 1 %.
-BILATERAL = {"neighbors": 12, "spatial": 0.4, "color": 0.15, "ridge": 1e-2}
-
 #: :func:`bilateral_fill`'s setting with an MVS network's depth as a further ``guide`` (the prior
 #: of the recommended model, ``HintBlend`` ``prior="bilateral_mvs"``), chosen on the same 8
-#: keyframes (session 10): the guide's depth edges let the fill reach farther (``spatial`` 0.5),
-#: and colours averaged over 5x5 pixels weigh less noisily than one pixel's.
+#: keyframes as :data:`mvg.hints.BILATERAL` (session 10): the guide's depth edges let the fill
+#: reach farther (``spatial`` 0.5), and colours averaged over 5x5 pixels weigh less noisily than
+#: one pixel's.
 BILATERAL_MVS = {**BILATERAL, "spatial": 0.5, "color_window": 5, "guide_sigma": 0.07}
-
-
-def box_mean(image: np.ndarray, window: int) -> np.ndarray:
-    """``[C,H,W]`` mean of ``image`` ``[C,H,W]`` over the ``window x window`` box around each pixel
-    (odd ``window``), clipped to the image (border pixels average fewer values). Float64."""
-    image = np.asarray(image, np.float64)
-    r = window // 2
-    total = np.pad(image, ((0, 0), (1, 0), (1, 0))).cumsum(1).cumsum(2)
-    count = np.pad(np.ones(image.shape[1:]), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
-    height, width = image.shape[1:]
-    top, bottom = np.clip(np.arange(height) - r, 0, height), np.clip(np.arange(height) + r + 1, 0, height)
-    left, right = np.clip(np.arange(width) - r, 0, width), np.clip(np.arange(width) + r + 1, 0, width)
-
-    def box(s: np.ndarray) -> np.ndarray:
-        rows = s[..., bottom, :] - s[..., top, :]
-        return rows[..., right] - rows[..., left]
-
-    return box(total) / box(count)
-
-
-def bilateral_fill(
-    hints: np.ndarray,
-    image: np.ndarray,
-    *,
-    neighbors: int = BILATERAL["neighbors"],
-    spatial: float = BILATERAL["spatial"],
-    color: float = BILATERAL["color"],
-    ridge: float = BILATERAL["ridge"],
-    color_window: int = 1,
-    guide: np.ndarray | None = None,
-    guide_sigma: float = BILATERAL_MVS["guide_sigma"],
-    chunk: int = 1 << 15,
-) -> np.ndarray:
-    """``[H,W]`` dense depth from the ``[H,W]`` sparse ``hints`` (0 = none) and the ``[3,H,W]``
-    ``image`` (0-1) of the same view: at every pixel ``p``, the value at ``p`` of the plane (depth
-    over pixel offsets) fitted by weighted least squares to its ``neighbors`` nearest hints ``q``,
-    with weights ``exp(-|q - p|^2 / (2 (spatial s)^2)) exp(-|c_q - c_p|^2 / (2 color^2))`` (``s``
-    the mean hint spacing ``sqrt(H W / n)``, ``c`` the RGB colour, averaged over the
-    ``color_window`` box around the pixel: :func:`box_mean`) and the slopes (in units of ``s``)
-    pulled towards 0 by ``ridge``; clamped to the range of the hints; hint pixels keep their value.
-    Zeros without hints, the hint's value with one. Float32; pixels in chunks of ``chunk`` (memory
-    ``O(chunk * neighbors)``).
-
-    ``guide``: an optional ``[H,W]`` depth map of the same view (e.g. an MVS network's), whose depth
-    edges the fill should follow too: each weight is further multiplied by
-    ``exp(-(ln g_q - ln g_p)^2 / (2 guide_sigma^2))`` where both guide depths are valid (finite,
-    ``> 0``; a pair with an invalid one keeps its weight). Only its relative changes matter, so a
-    guide that is wrong in scale or by tens of per cent still separates a foreground from what lies
-    behind it."""
-    from scipy.spatial import cKDTree
-
-    hints, image = np.asarray(hints), np.asarray(image)
-    if hints.ndim != 2:
-        raise ValueError(f"hints: expected an [H, W] map, got shape {list(hints.shape)}")
-    if image.shape != (3, *hints.shape):
-        raise ValueError(f"image: expected [3, {hints.shape[0]}, {hints.shape[1]}] (the hints' view), got {list(image.shape)}")
-    for name, value in (("neighbors", neighbors), ("chunk", chunk)):
-        if not (isinstance(value, int) and value >= 1):
-            raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
-    if not (isinstance(color_window, int) and color_window >= 1 and color_window % 2):
-        raise ValueError(f"color_window: expected an odd integer >= 1, got {color_window!r}")
-    if guide is not None:
-        guide = np.asarray(guide)
-        if guide.shape != hints.shape:
-            raise ValueError(f"guide: expected an [H, W] depth map of the hints' shape {list(hints.shape)}, got {list(guide.shape)}")
-    for name, value in (("spatial", spatial), ("color", color), ("guide_sigma", guide_sigma)):
-        if not value > 0:
-            raise ValueError(f"{name}: expected > 0, got {value!r}")
-    if not ridge >= 0:
-        raise ValueError(f"ridge: expected >= 0, got {ridge!r}")
-    height, width = hints.shape
-    valid = np.isfinite(hints) & (hints > 0)
-    v, u = np.nonzero(valid)
-    if len(v) == 0:
-        return np.zeros(hints.shape, np.float32)
-    values = hints[v, u].astype(np.float64)
-    spacing = np.sqrt(height * width / len(v))
-    smooth = box_mean(image, color_window) if color_window > 1 else image
-    colours = np.moveaxis(smooth, 0, -1).reshape(-1, 3).astype(np.float64)
-    hint_colours = colours[v * width + u]
-    if guide is not None:
-        guide = guide.astype(np.float64).reshape(-1)
-        guide_ok = np.isfinite(guide) & (guide > 0)
-        log_guide = np.log(np.where(guide_ok, guide, 1.0))
-        hint_log_guide, hint_guide_ok = log_guide[v * width + u], guide_ok[v * width + u]
-    k = min(neighbors, len(v))
-    tree = cKDTree(np.stack([v, u], 1))
-    out = np.empty(height * width, np.float64)
-    for start in range(0, height * width, chunk):
-        pixels = np.arange(start, min(start + chunk, height * width))
-        pv, pu = pixels // width, pixels % width
-        dist, idx = tree.query(np.stack([pv, pu], 1), k)
-        dist, idx = dist.reshape(len(pixels), k), idx.reshape(len(pixels), k)
-        colour_gap = ((hint_colours[idx] - colours[pixels][:, None]) ** 2).sum(-1)
-        exponent = -0.5 * (dist / (spatial * spacing)) ** 2 - 0.5 * colour_gap / color**2
-        if guide is not None:
-            both = hint_guide_ok[idx] & guide_ok[pixels][:, None]
-            guide_gap = np.where(both, hint_log_guide[idx] - log_guide[pixels][:, None], 0.0)
-            exponent -= 0.5 * (guide_gap / guide_sigma) ** 2
-        weight = np.exp(exponent) + 1e-12
-        weight /= weight.sum(1, keepdims=True)
-        design = np.stack([np.ones_like(dist), (u[idx] - pu[:, None]) / spacing, (v[idx] - pv[:, None]) / spacing], -1)
-        system = np.einsum("nk,nki,nkj->nij", weight, design, design)
-        system[:, 1, 1] += ridge
-        system[:, 2, 2] += ridge
-        rhs = np.einsum("nk,nki,nk->ni", weight, design, values[idx])
-        out[pixels] = np.linalg.solve(system, rhs[..., None])[:, 0, 0]
-    dense = np.clip(out.reshape(height, width), values.min(), values.max())
-    return np.where(valid, hints, dense).astype(np.float32)
 
 
 def bilateral_prior(
@@ -176,11 +65,8 @@ def bilateral_prior(
         raise ValueError(f"images: expected {[b, 3, height, width]}, got {list(images.shape)}")
     if guide is not None and tuple(guide.shape) != (b, height, width):
         raise ValueError(f"guide: expected {[b, height, width]} depth, got {list(guide.shape)}")
-    maps = hints.detach()[:, 0].float().cpu().numpy()
-    pictures = images.detach().float().cpu().numpy()
-    guides = [None] * b if guide is None else list(guide.detach().float().cpu().numpy())
-    dense = np.stack([bilateral_fill(m, p, guide=g, **options) for m, p, g in zip(maps, pictures, guides)])
-    prior = torch.from_numpy(dense)[:, None].to(device=hints.device, dtype=hints.dtype)
+    dense = bilateral_fill(hints.detach()[:, 0], images.detach(), guide=None if guide is None else guide.detach(), **options)
+    prior = dense[:, None].to(dtype=hints.dtype)
     return prior, (torch.isfinite(hints) & (hints > 0)).flatten(1).any(dim=1)
 
 
@@ -280,6 +166,7 @@ def build_baseline(name: str) -> HintBaseline:
 __all__ = [
     "BASELINES",
     "BILATERAL",
+    "BILATERAL_MVS",
     "HintBaseline",
     "bilateral_fill",
     "bilateral_prior",

@@ -32,7 +32,9 @@ if TYPE_CHECKING:
     from mvg._core import FilterSettings, SurfaceSettings
 
 __all__ = [
+    "BILATERAL",
     "aggregate_hints",
+    "bilateral_fill",
     "derive_seed",
     "filter_hints",
     "hints_density",
@@ -68,6 +70,12 @@ SURFACE_TEST: SurfaceSettings = {
     "sigma": 3.0,
     "min_extent": 0.25,
 }
+
+#: :func:`bilateral_fill`'s defaults, chosen on the first 8 of the 25 HoloLens test keyframes
+#: (fmvg hints at 0.1 %, 0.5 %, 3 % and 3 % on scan lines; session 9, ``err_rel_0.02_nonhint``):
+#: ``spatial`` 0.3 suits sparse uniform hints best, 0.5 scan lines; colour 0.1-0.3 all within 1 %.
+#: ``guide_sigma`` applies only with a ``guide`` (see :data:`mvg.baselines.BILATERAL_MVS`).
+BILATERAL = {"neighbors": 12, "spatial": 0.4, "color": 0.15, "ridge": 1e-2, "color_window": 1, "guide_sigma": 0.07}
 
 
 # ----------------------------------------------------------------------------- conversions
@@ -497,6 +505,90 @@ def filter_hints(
         assert out_source is not None  # the core returns it when asked
         return out, _like(out_source.reshape(arr.shape), hints)
     return out
+
+
+def _check_positive(name: str, value: Any, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (0 < value < float("inf")):
+        raise ValueError(f"{name}: expected {what}, got {value!r}")
+    return float(value)
+
+
+def _check_count(name: str, value: Any, what: str, odd: bool = False) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1 or (odd and value % 2 == 0):
+        raise ValueError(f"{name}: expected {what}, got {value!r}")
+    return int(value)
+
+
+def bilateral_fill(
+    hints: Any,
+    image: Any,
+    *,
+    guide: Any = None,
+    neighbors: int = BILATERAL["neighbors"],
+    spatial: float = BILATERAL["spatial"],
+    color: float = BILATERAL["color"],
+    ridge: float = BILATERAL["ridge"],
+    color_window: int = BILATERAL["color_window"],
+    guide_sigma: float = BILATERAL["guide_sigma"],
+    num_threads: int | None = None,
+) -> Any:
+    """Dense depth from sparse hints, guided by the image of the same view (Rust core).
+
+    At every pixel ``p``, the value at ``p`` of the plane (depth over pixel offsets) fitted by
+    weighted least squares to its ``neighbors`` nearest hints ``q`` (by pixel distance, ties by
+    the hints' row-major order), with weights ``exp(-|q - p|^2 / (2 (spatial s)^2))
+    exp(-|c_q - c_p|^2 / (2 color^2))`` (``s`` the mean hint spacing ``sqrt(H W / n)``, ``c`` the
+    colour averaged over the ``color_window`` box around the pixel, clipped to the image), and the
+    slopes (in units of ``s``) pulled towards 0 by ``ridge``; clamped to the range of the hints;
+    hint pixels keep their value. Depth edges mostly follow colour edges, so the fill does not
+    average across them. Zeros without hints, the hint's value with one; a system that cannot be
+    solved (only with ``ridge=0``) gives the weighted mean.
+
+    ``guide``: an optional depth map of the same view (e.g. an MVS network's), whose depth edges
+    the fill should follow too: each weight is further multiplied by ``exp(-(ln g_q - ln g_p)^2 /
+    (2 guide_sigma^2))`` where both guide depths are valid (finite, ``> 0``; a pair with an
+    invalid one keeps its weight). Only relative changes matter, so a guide wrong in scale, or by
+    tens of per cent, still separates a foreground from what lies behind it.
+
+    Args:
+        hints: ``[H,W]`` or ``[B,H,W]`` (numpy or torch); finite values ``> 0`` are hints.
+        image: ``[3,H,W]`` or ``[B,3,H,W]`` RGB (0-1) of the hints' view.
+        guide: ``None``, or a depth map shaped like ``hints``.
+        neighbors: hints per fit (>= 1); spatial, color, guide_sigma: scales (> 0);
+        ridge: slope penalty (>= 0); color_window: odd box side (>= 1).
+        num_threads: ``None`` (all cores) or a positive integer (1: no pool); the result is
+            the same either way.
+
+    Returns:
+        Float32 like ``hints`` (a torch tensor on its device for torch input).
+    """
+    neighbors = _check_count("neighbors", neighbors, "an integer >= 1")
+    color_window = _check_count("color_window", color_window, "an odd integer >= 1", odd=True)
+    spatial = _check_positive("spatial", spatial, "a finite number > 0 (a fraction of the hint spacing)")
+    color = _check_positive("color", color, "a finite number > 0 (image units)")
+    guide_sigma = _check_positive("guide_sigma", guide_sigma, "a finite number > 0 (log depth)")
+    ridge = _check_nonnegative("ridge", ridge, "a finite number >= 0")
+    threads = _check_threads(num_threads)
+    maps = _to_numpy(hints, "hints", np.float32)
+    if maps.ndim not in (2, 3) or 0 in maps.shape:
+        raise ValueError(f"hints: expected a non-empty [H, W] or [B, H, W] map, got shape {_shape_str(maps.shape)}")
+    batched = maps.ndim == 3
+    stack = maps if batched else maps[None]
+    b, height, width = stack.shape
+    want = (b, 3, height, width) if batched else (3, height, width)
+    pictures = _to_numpy(image, "image", np.float32)
+    if pictures.shape != want:
+        raise ValueError(f"image: expected {_shape_str(want)} (RGB of the hints' view), got {_shape_str(pictures.shape)}")
+    guides = None
+    if guide is not None:
+        guides = _to_numpy(guide, "guide", np.float32)
+        if guides.shape != maps.shape:
+            raise ValueError(f"guide: expected a depth map shaped like the hints {_shape_str(maps.shape)}, got {_shape_str(guides.shape)}")
+        guides = guides.reshape(stack.shape)
+    settings = {"neighbors": neighbors, "spatial": spatial, "color": color, "ridge": ridge,
+                "color_window": color_window, "guide_sigma": guide_sigma}  # fmt: skip
+    out = _core.bilateral_fill(stack, pictures.reshape(b, 3, height, width), guides, settings, threads)
+    return _like(np.ascontiguousarray(out.reshape(maps.shape)), hints)
 
 
 def hints_density(hints: Any) -> Any:

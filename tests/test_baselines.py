@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from mvg.baselines import BASELINES, bilateral_fill, bilateral_prior, box_mean, build_baseline, interpolate_hints, prior_hints
+from mvg.baselines import BASELINES, BILATERAL_MVS, bilateral_fill, bilateral_prior, build_baseline, interpolate_hints, prior_hints
+from bilateral_reference import box_mean, fill_reference
 from mvg.cli import main
 from test_train import TINY_OPTIONS, VIEWS, make_tiny_scene
 
@@ -315,7 +316,7 @@ def test_bilateral_fill_matches_a_pixel_by_pixel_reference() -> None:
     hints[rows, cols] = rng.uniform(1.0, 3.0, 10)
     image = rng.random((3, height, width)).astype(np.float32)
     n = int((hints > 0).sum())
-    got = bilateral_fill(hints, image, neighbors=n, spatial=0.5, color=0.3, ridge=0.05, chunk=7)
+    got = bilateral_fill(hints, image, neighbors=n, spatial=0.5, color=0.3, ridge=0.05)
     np.testing.assert_allclose(got, _bilateral_by_hand(hints, image, 0.5, 0.3, 0.05), rtol=2e-6)
 
 
@@ -330,11 +331,34 @@ def test_bilateral_fill_with_a_guide_and_a_colour_window_matches_the_reference()
     guide[5, 5] = np.nan
     n = int((hints > 0).sum())
     got = bilateral_fill(hints, image, neighbors=n, spatial=0.6, color=0.4, ridge=0.02, color_window=3,
-                         guide=guide, guide_sigma=0.3, chunk=5)  # fmt: skip
+                         guide=guide, guide_sigma=0.3)  # fmt: skip
     want = _bilateral_by_hand(hints, _box_by_hand(image.astype(np.float64), 3), 0.6, 0.4, 0.02, np.nan_to_num(guide), 0.3)
     np.testing.assert_allclose(got, want, rtol=2e-6)
     np.testing.assert_allclose(box_mean(image, 5), _box_by_hand(image.astype(np.float64), 5), rtol=1e-12)
-    np.testing.assert_array_equal(box_mean(image, 1), image)
+
+
+def test_bilateral_fill_takes_the_nearest_hints_ties_by_row_major_order() -> None:
+    """Hints on a regular grid put many at the same distance from a pixel: the core keeps the
+    ones first in row-major order, as the numpy + scipy reference does; a batch and 1 or 2
+    threads give the same maps."""
+    rng = np.random.default_rng(2)
+    height, width = 40, 52
+    hints = np.zeros((height, width), np.float32)
+    hints[2::5, 3::5] = rng.uniform(1.0, 4.0, hints[2::5, 3::5].shape)
+    hints[rng.integers(0, height, 30), rng.integers(0, width, 30)] = rng.uniform(1.0, 4.0, 30)
+    image = rng.random((3, height, width)).astype(np.float32)
+    guide = rng.uniform(1.0, 4.0, (height, width)).astype(np.float32)
+    # Without a ridge a 5-hint plane fit can be ill-conditioned, where two solvers part in the 6th digit.
+    cases = (({}, 1e-6), ({"guide": guide, **BILATERAL_MVS}, 1e-6), ({"neighbors": 5, "ridge": 0.0, "spatial": 0.8}, 1e-4))
+    for options, rtol in cases:
+        want = fill_reference(hints, image, **options)
+        np.testing.assert_allclose(bilateral_fill(hints, image, num_threads=1, **options), want, rtol=rtol)
+    batch = torch.from_numpy(np.stack([hints, np.roll(hints, 7, axis=1)]))
+    pictures = torch.from_numpy(np.stack([image, image[::-1].copy()]))
+    got = bilateral_fill(batch, pictures, num_threads=2)
+    assert isinstance(got, torch.Tensor) and got.dtype == torch.float32 and got.shape == (2, height, width)
+    for b in range(2):
+        np.testing.assert_array_equal(got[b].numpy(), bilateral_fill(batch[b].numpy(), pictures[b].numpy(), num_threads=1))
 
 
 def test_bilateral_fill_follows_the_depth_edges_of_its_guide() -> None:
@@ -372,13 +396,15 @@ def test_bilateral_fill_errors_name_the_argument() -> None:
     hints, image = np.ones((4, 5), np.float32), np.zeros((3, 4, 5), np.float32)
     with pytest.raises(ValueError, match=r"image: expected \[3, 4, 5\]"):
         bilateral_fill(hints, image[:, :3])
-    with pytest.raises(ValueError, match=r"hints: expected an \[H, W\] map"):
+    with pytest.raises(ValueError, match=r"hints: expected a non-empty \[H, W\] or \[B, H, W\] map"):
+        bilateral_fill(hints[None, None], image)
+    with pytest.raises(ValueError, match=r"image: expected \[1, 3, 4, 5\]"):
         bilateral_fill(hints[None], image)
-    for name, value in (("neighbors", 0), ("spatial", 0.0), ("color", -1.0), ("ridge", -0.1), ("chunk", 0),
-                        ("color_window", 4), ("guide_sigma", 0.0)):  # fmt: skip
+    for name, value in (("neighbors", 0), ("spatial", 0.0), ("color", -1.0), ("ridge", -0.1), ("num_threads", 0),
+                        ("color_window", 4), ("guide_sigma", 0.0), ("spatial", float("nan"))):  # fmt: skip
         with pytest.raises(ValueError, match=f"{name}: expected"):
             bilateral_fill(hints, image, **{name: value})
-    with pytest.raises(ValueError, match=r"guide: expected an \[H, W\] depth map of the hints' shape \[4, 5\]"):
+    with pytest.raises(ValueError, match=r"guide: expected a depth map shaped like the hints \[4, 5\]"):
         bilateral_fill(hints, image, guide=hints[:3])
     with pytest.raises(ValueError, match=r"guide: expected \[1, 4, 5\] depth"):
         bilateral_prior(torch.ones(1, 1, 4, 5), torch.zeros(1, 3, 4, 5), guide=torch.ones(1, 1, 4, 5))

@@ -1,5 +1,6 @@
 //! mvg-core: sparse depth-hint sampling, multi-view aggregation and occlusion filtering for
-//! guided multi-view stereo (Poggi, Conti, Mattoccia, IROS 2022), in pure Rust.
+//! guided multi-view stereo (Poggi, Conti, Mattoccia, IROS 2022), and the image-guided fill of
+//! sparse hints into dense depth ([`bilateral_fill`]), in pure Rust.
 //!
 //! All buffers are plain row-major slices with explicit sizes ([`Dims`]); camera matrices are
 //! f64 (`intrinsics` 3x3 with pixel centres at integer coordinates, `cam_from_world` 4x4
@@ -14,6 +15,7 @@ mod bits;
 pub mod camera;
 pub mod dims;
 pub mod error;
+pub mod fill;
 pub mod filter;
 pub(crate) mod map;
 pub mod rng;
@@ -23,6 +25,7 @@ pub mod standalone;
 pub use aggregate::{aggregate_hints, AggregateParams, CameraSlices, Mode, Output};
 pub use dims::{Dims, Exec};
 pub use error::HintError;
+pub use fill::{bilateral_fill, FillInput, FillParams};
 pub use filter::{FilterParams, SurfaceParams};
 pub use rng::derive_seed;
 pub use sample::{sample_hints, Pattern, SampleParams};

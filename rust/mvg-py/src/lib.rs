@@ -8,9 +8,9 @@
 use std::sync::{Arc, Mutex};
 
 use mvg_core::{
-    aggregate_hints as core_aggregate, filter_hints as core_filter, sample_hints as core_sample,
-    AggregateParams, CameraSlices, Dims, Exec, FilterParams, HintError, MapInput, Mode, Output,
-    Pattern, SampleParams, SurfaceParams,
+    aggregate_hints as core_aggregate, bilateral_fill as core_fill, filter_hints as core_filter,
+    sample_hints as core_sample, AggregateParams, CameraSlices, Dims, Exec, FillInput, FillParams,
+    FilterParams, HintError, MapInput, Mode, Output, Pattern, SampleParams, SurfaceParams,
 };
 use numpy::ndarray::{ArrayD, IxDyn};
 use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
@@ -358,6 +358,61 @@ fn filter_hints<'py>(
     maps_to_numpy(py, maps, &shape)
 }
 
+/// Settings of the bilateral fill, as passed by `mvg.hints.bilateral_fill`.
+#[derive(FromPyObject)]
+#[pyo3(from_item_all)]
+struct FillArgs {
+    neighbors: usize,
+    spatial: f64,
+    color: f64,
+    ridge: f64,
+    color_window: usize,
+    guide_sigma: f64,
+}
+
+/// `hints` `[B, H, W]` float32, `image` `[B, C, H, W]` float32, optional `guide` `[B, H, W]`
+/// float32 -> the filled `[B, H, W]` float32.
+#[pyfunction]
+#[pyo3(signature = (hints, image, guide, settings, num_threads))]
+fn bilateral_fill<'py>(
+    py: Python<'py>,
+    hints: PyReadonlyArrayDyn<'py, f32>,
+    image: PyReadonlyArrayDyn<'py, f32>,
+    guide: Option<PyReadonlyArrayDyn<'py, f32>>,
+    settings: FillArgs,
+    num_threads: Option<usize>,
+) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+    let (hints, shape) = view("hints", &hints, 3)?;
+    let (image, image_shape) = view("image", &image, 4)?;
+    let guide = guide.as_ref().map(|g| view("guide", g, 3)).transpose()?;
+    let dims = Dims {
+        batch: shape[0],
+        views: 1,
+        height: shape[1],
+        width: shape[2],
+    };
+    let params = FillParams {
+        neighbors: settings.neighbors,
+        spatial: settings.spatial,
+        color: settings.color,
+        ridge: settings.ridge,
+        color_window: settings.color_window,
+        guide_sigma: settings.guide_sigma,
+    };
+    let input = FillInput {
+        hints,
+        image,
+        channels: image_shape[1],
+        guide: guide.map(|(g, _)| g),
+    };
+    let out = run(py, num_threads, |exec| {
+        let mut out = vec![0.0f32; hints.len()];
+        core_fill(input, dims, &params, exec, &mut out)?;
+        Ok(out)
+    })?;
+    to_numpy(py, out, &shape)
+}
+
 /// `mvg_core::derive_seed` (SplitMix64 mixing of a seed and indices).
 #[pyfunction]
 fn derive_seed(seed: u64, indices: Vec<u64>) -> u64 {
@@ -369,6 +424,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(sample_hints, m)?)?;
     m.add_function(wrap_pyfunction!(aggregate_hints, m)?)?;
     m.add_function(wrap_pyfunction!(filter_hints, m)?)?;
+    m.add_function(wrap_pyfunction!(bilateral_fill, m)?)?;
     m.add_function(wrap_pyfunction!(derive_seed, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
