@@ -200,36 +200,57 @@ impl Hints {
         }
     }
 
+    /// Offers the hints of grid cell `(gy, gx)` (skipped when outside the grid) to `best`, the
+    /// `k` nearest of pixel `(v, u)` so far.
+    #[inline(always)]
+    fn offer(
+        &self,
+        (gy, gx): (i64, i64),
+        (v, u): (i64, i64),
+        k: usize,
+        best: &mut Vec<(i64, u32)>,
+    ) {
+        if gy < 0 || gx < 0 || gy >= self.grid_rows as i64 || gx >= self.grid_cols as i64 {
+            return;
+        }
+        let cell = gy as usize * self.grid_cols + gx as usize;
+        for &i in &self.members[self.start[cell]..self.start[cell + 1]] {
+            let (dv, du) = (self.rows[i as usize] - v, self.cols[i as usize] - u);
+            let key = (dv * dv + du * du, i);
+            if best.len() == k {
+                if key >= best[k - 1] {
+                    continue;
+                }
+                best.pop();
+            }
+            // Insertion from the back: `best` is short, and a call to memmove costs more.
+            best.push(key);
+            let mut j = best.len() - 1;
+            while j > 0 && best[j - 1] > key {
+                best[j] = best[j - 1];
+                j -= 1;
+            }
+            best[j] = key;
+        }
+    }
+
     /// The `k` nearest hints of pixel `(v, u)` into `best`, as `(squared distance, index)`
     /// ascending (see the module docs for the order).
     fn nearest(&self, v: i64, u: i64, k: usize, best: &mut Vec<(i64, u32)>) {
         best.clear();
         let c = self.cell as i64;
         let (cy, cx) = (v / c, u / c);
-        let (gr, gc) = (self.grid_rows as i64, self.grid_cols as i64);
-        let reach = gr.max(gc);
-        let visit = |gy: i64, gx: i64, best: &mut Vec<(i64, u32)>| {
-            if gy < 0 || gx < 0 || gy >= gr || gx >= gc {
-                return;
-            }
-            let cell = (gy * gc + gx) as usize;
-            for &i in &self.members[self.start[cell]..self.start[cell + 1]] {
-                let (dv, du) = (self.rows[i as usize] - v, self.cols[i as usize] - u);
-                let key = (dv * dv + du * du, i);
-                if best.len() == k {
-                    if key >= best[k - 1] {
-                        continue;
-                    }
-                    best.pop();
-                }
-                let at = best.partition_point(|&b| b < key);
-                best.insert(at, key);
-            }
-        };
+        let reach = self.grid_rows.max(self.grid_cols) as i64;
+        // Pixels from (v, u) to the nearest pixel outside the cells of rings < ring + 1.
+        let margin = (u - cx * c)
+            .min(v - cy * c)
+            .min((cx + 1) * c - 1 - u)
+            .min((cy + 1) * c - 1 - v)
+            + 1;
         for ring in 0..=reach {
-            // Every hint of ring `ring` or beyond is at least (ring - 1) c + 1 px away.
+            // Every hint of ring `ring` or beyond is at least (ring - 1) c + margin px away.
             if ring > 0 && best.len() == k {
-                let bound = (ring - 1) * c + 1;
+                let bound = (ring - 1) * c + margin;
                 if best[k - 1].0 < bound * bound {
                     break;
                 }
@@ -237,11 +258,11 @@ impl Hints {
             for gy in cy - ring..=cy + ring {
                 if (gy - cy).abs() == ring {
                     for gx in cx - ring..=cx + ring {
-                        visit(gy, gx, best);
+                        self.offer((gy, gx), (v, u), k, best);
                     }
                 } else {
-                    visit(gy, cx - ring, best);
-                    visit(gy, cx + ring, best);
+                    self.offer((gy, cx - ring), (v, u), k, best);
+                    self.offer((gy, cx + ring), (v, u), k, best);
                 }
             }
         }
