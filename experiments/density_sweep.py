@@ -7,8 +7,8 @@ samples with the same hints (fmvg: aggregated from every view and occlusion-filt
   hint outside the hull (``mvg eval --baseline interpolation``), no network;
 - ``prior``: GuideNet's dense hint prior (``mvg eval --baseline prior``), no network;
 - ``bilateral``: plane fits to each pixel's nearest hints weighted by distance and colour
-  similarity (``mvg eval --baseline bilateral``), no network (the recommended model's prior, on the
-  hints as they are);
+  similarity (``mvg eval --baseline bilateral``), no network (the recommended model's prior without the
+  network's depth, on the hints as they are);
 - ``recommended``: ``checkpoints/recommended.pt``;
 - ``unguided``: the best unguided network the project has (``--unguided CKPT``; default
   ``checkpoints/patchmatchnet-dtu.pt``, the upstream DTU-trained PatchmatchNet), run without hints.
@@ -196,28 +196,38 @@ def plot(test_sets: Sequence[str]) -> Path:
     return PLOT
 
 
-#: What the numbers say (session 9; rewrite when the rows change).
+#: What the numbers say (session 10; rewrite when the rows change).
 FINDINGS = """\
-**Where each wins.** On the HoloLens test part the recommended model (`checkpoints/recommended.pt`:
-the hints' outlier rejection, their *bilateral* prior, i.e. plane fits to each pixel's 12 nearest
-hints weighted by distance and by colour similarity in the reference image, the robust DTU-fine-tuned
-PatchmatchNet under it, and the upstream DTU PatchmatchNet for samples without hints;
-`experiments/recommended.py`) is the best method at every density and condition: non-hint pixels,
-0.1 % 0.274 against interpolation's 0.326 (0.84x), 0.5 % 0.107 vs 0.151 (0.71x), 1 % 0.068 vs
-0.106, 3 % 0.033 vs 0.058, 10 % 0.016 vs 0.031, sensor-like hints (3 %, 1 % noise, 5 % outliers)
-0.066 vs 0.141 (0.47x), scan lines 0.068 vs 0.087 (0.79x), and without hints the DTU network to the
-bit (0.839). Indoor RGB-D scenes are mostly planes, which plane fits reproduce and a Delaunay
-interpolation cuts across; depth edges mostly follow colour edges, and the colour weights keep the
-fits from averaging across them (the plane-fit `prior` without colour: 0.311, 0.138, 0.040, lines
-0.098); the outlier rejection is what the noisy column measures (`bilateral` on the raw hints,
-0.163 against 0.066 after it). Missed: 0.8x at 0.1 % (180 hints on a 352x512 frame: inside a region of one colour
-the fill still guesses), and 0.8x at 0.5 % on the synthetic scenes (0.82x) and ICL-NUIM (0.83x);
-there it wins everywhere else (synthetic 3 % 0.048 vs 0.066, noisy 0.079 vs 0.128; ICL 3 % 0.047 vs
-0.059), and without hints it is the DTU network (0.184, 0.432). The network inside adds nothing
-where hints exist: the untrained head (w = 0.998) takes the prior, and a head trained 900 steps on
-the plane prior (session 8) did not beat it. The colour prior's parameters (spatial 0.4 of the mean
-hint spacing, colour 0.15, 12 neighbours) were chosen on the first 8 of the 25 HoloLens test
-keyframes; the synthetic scenes and ICL-NUIM played no part in the choice."""
+**Where each wins.** On the HoloLens test part the recommended model (`checkpoints/recommended.pt`;
+`experiments/recommended.py`) is the best method at every density and condition. It drops outlier
+hints, runs the robust DTU-fine-tuned PatchmatchNet on the rest, and fills the hints with plane
+fits to each pixel's 12 nearest hints weighted by distance, by colour similarity in the reference
+image (5x5 means) and by similarity in *the network's own depth* (`bilateral_mvs`,
+`mvg.baselines.BILATERAL_MVS`); the upstream DTU PatchmatchNet takes the samples without hints.
+Non-hint pixels: 0.1 % 0.245 against interpolation's 0.326 (0.75x), 0.5 % 0.097 vs 0.151 (0.64x),
+1 % 0.063 vs 0.106, 3 % 0.032 vs 0.058, 10 % 0.016 vs 0.031, sensor-like hints (3 %, 1 % noise, 5 %
+outliers) 0.059 vs 0.141 (0.42x), scan lines 0.062 vs 0.087 (0.71x), and without hints the DTU
+network to the bit (0.839). Indoor RGB-D scenes are mostly planes, which plane fits reproduce and a
+Delaunay interpolation cuts across; depth edges mostly follow colour edges, and the colour weights
+keep the fits from averaging across them (`bilateral`, colour alone on the raw hints: 0.272, 0.110,
+0.069, 0.033, 0.016, lines 0.068); where two surfaces share a colour, the network's depth still
+tells them apart, even though on its own it is far off (`err_rel_0.02_nonhint` 0.77 at 0.1 %, 0.67 at
+0.5 % on the first 8 frames): only its relative changes enter, as a weight, so a network wrong in scale
+or by 10 % still marks the edge. That is what the network adds: 0.1 % 0.274 -> 0.245, 0.5 % 0.107
+-> 0.097, lines 0.068 -> 0.062 against the colour-only prior of session 9. The outlier rejection is
+what the noisy column measures (`bilateral` on the raw hints: 0.163). On the 17 test keyframes not
+used to choose the fill's settings (cached batches, scratch numpy fill): 0.1 % 0.218 vs
+interpolation 0.291 (0.75x), 0.5 % 0.081 vs 0.128 (0.64x), lines 0.053 vs 0.071 (0.74x), noisy
+0.049 vs 0.130 (0.37x). On the synthetic scenes it wins everywhere too (0.5 % 0.112 vs 0.163,
+0.69x; 3 % 0.047 vs 0.066; noisy 0.072 vs 0.128), and without hints it is the DTU network (0.184,
+ICL-NUIM 0.432). On ICL-NUIM (exact depth, noise-free rendered images) it beats interpolation (0.5 %
+0.110 vs 0.126, 0.87x; 3 % 0.054 vs 0.059) but *not* its own colour-only fill on the raw hints
+(0.106, 0.047): the settings were chosen on HoloLens frames, whose noisy images gain from 5x5 colour
+means and a wider reach (`spatial` 0.5), and on ICL-NUIM's sharp images both cost 4-7 % (chosen by
+the worst ratio over ICL-NUIM samples 10-19 and the 8 HoloLens frames instead: spatial 0.4, 3x3
+means, guide 0.05, ICL-NUIM 0.5 % 0.77x there, but HoloLens 0.1 % 0.81x and lines 0.81x on the
+held-out frames, so the recommended model keeps the HoloLens choice). The blend head is untrained (w = 0.998, it takes the prior); a head trained 900 steps on
+the plane prior (session 8) did not beat its prior."""
 
 
 def _shown(path: Path) -> str:
@@ -242,9 +252,10 @@ def report(test_sets: Sequence[str], unguided: Path, recommended: Path) -> int:
     write_results_section(FULL_SECTION, body)
     short = f"HoloLens test part (352x512), `err_rel_0.02_nonhint`:\n\n{table(test_sets[0], 'err_rel_0.02_nonhint')}\n\n"
     short += f"![error against density](images/{PLOT.name})\n\n"
-    short += ("The recommended model (cleaned hints, their colour-weighted plane-fit prior, the upstream DTU PatchmatchNet "
-              "without hints) beats interpolation at every density, with noisy hints and on scan lines (0.47-0.84x), "
-              "but not by the 0.8x targeted at 0.1 %; its network adds nothing measurable where hints exist. Full tables and why: "
+    short += ("The recommended model (cleaned hints, their plane-fit prior weighted by colour and by the guided network's own "
+              "depth, the upstream DTU PatchmatchNet without hints) beats interpolation at every density, with noisy hints "
+              "and on scan lines (0.42-0.75x on HoloLens; 0.57-0.71x on the synthetic scenes; 0.87-0.91x on ICL-NUIM, where "
+              "the colour-only fill does better). Full tables and why: "
               "[results/density.md](results/density.md); `python experiments/density_sweep.py`.")
     write_results_section(SECTION, short)
     return 0

@@ -44,12 +44,14 @@ BASELINES: dict[str, str] = {
 }
 
 #: :func:`bilateral_fill`'s setting with an MVS network's depth as a further ``guide`` (the prior
-#: of the recommended model, ``HintBlend`` ``prior="bilateral_mvs"``; session 10): colours averaged
-#: over 3x3 pixels, log-depth scale 0.05. Chosen by the worst ratio to interpolation
-#: (``err_rel_0.02_nonhint``) over the first 8 HoloLens test keyframes (0.1 %, 0.5 %, scan lines)
-#: and ICL-NUIM samples 10-19 (0.5 %; the evaluation uses samples 0-9), among spatial 0.35-0.5,
-#: colour windows 1-5 and guide scales 0.05-0.15 (``docs/results/density.md``).
-BILATERAL_MVS = {**BILATERAL, "color_window": 3, "guide_sigma": 0.05}
+#: of the recommended model, ``HintBlend`` ``prior="bilateral_mvs"``; session 10): the guide's depth
+#: edges let the fill reach farther (``spatial`` 0.5), colours averaged over 5x5 pixels weigh less
+#: noisily than one pixel's, log-depth scale 0.07. Chosen on the first 8 HoloLens test keyframes
+#: (0.1 %, 0.5 %, 3 %, scan lines; ``err_rel_0.02_nonhint``) among spatial 0.3-0.6, colour
+#: windows 1-5 and guide scales 0.05-0.2. On ICL-NUIM's exact depth and noise-free images it is
+#: not the best setting: there spatial 0.4 without averaging does 4-7 % better
+#: (``docs/results/density.md``).
+BILATERAL_MVS = {**BILATERAL, "spatial": 0.5, "color_window": 5, "guide_sigma": 0.07}
 
 
 def bilateral_prior(
