@@ -3,7 +3,7 @@
 per pixel with its hints' dense prior by a trained U-Net head (:class:`mvg.models.blend.HintBlend`:
 outlier hints dropped first, then ``log depth = w log prior + (1 - w) log mvs + r``; the prior is
 ``bilateral_mvs`` (session 10): plane fits to each pixel's nearest hints weighted by similarity in
-colour and in the network's own depth, :func:`mvg.baselines.bilateral_fill` with
+colour and in the network's own depth, :func:`mvg.hints.bilateral_fill` with
 :data:`mvg.baselines.BILATERAL_MVS`, so the network shows the prior where depth edges are); a sample
 without hints goes to the upstream DTU-trained PatchmatchNet (``checkpoints/patchmatchnet-dtu.pt``),
 the best unguided network the project has (the robust one is 2-33 % worse without hints).
