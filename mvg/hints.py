@@ -514,8 +514,8 @@ def _check_positive(name: str, value: Any, what: str) -> float:
     return float(value)
 
 
-def _check_count(name: str, value: Any, what: str, odd: bool = False) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1 or (odd and value % 2 == 0):
+def _check_count(name: str, value: Any, what: str, *, minimum: int = 1, odd: bool = False) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum or (odd and value % 2 == 0):
         raise ValueError(f"{name}: expected {what}, got {value!r}")
     return int(value)
 
@@ -678,16 +678,14 @@ def reject_outlier_hints(
         The hints with the rejected ones set to 0 (and non-hints 0), float32, like ``hints``
         (a torch tensor on its device for torch input).
     """
-    if isinstance(neighbors, bool) or not isinstance(neighbors, numbers.Integral) or neighbors < 2:
-        raise ValueError(f"neighbors: expected an integer >= 2, got {neighbors!r}")
-    for name, value in (("min_agree", min_agree), ("iterations", iterations)):
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-            raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
+    neighbors = _check_count("neighbors", neighbors, "an integer >= 2", minimum=2)
+    min_agree = _check_count("min_agree", min_agree, "an integer >= 1")
+    iterations = _check_count("iterations", iterations, "an integer >= 1")
     tolerance = _check_nonnegative("tolerance", tolerance, "a finite log-depth tolerance >= 0")
     mad_factor = _check_nonnegative("mad_factor", mad_factor, "a finite factor >= 0")
     arr = _to_numpy(hints, "hints", np.float32)
     if arr.ndim < 2:
         raise ValueError(f"hints: expected shape [..., H, W], got {_shape_str(arr.shape)}")
     maps = arr.reshape(-1, *arr.shape[-2:])
-    out = np.stack([_reject_outliers_one(m, int(neighbors), tolerance, mad_factor, int(min_agree), int(iterations)) for m in maps])
+    out = np.stack([_reject_outliers_one(m, neighbors, tolerance, mad_factor, min_agree, iterations) for m in maps])
     return _like(np.ascontiguousarray(out.reshape(arr.shape)), hints)

@@ -56,6 +56,19 @@ impl fmt::Display for HintError {
 
 impl std::error::Error for HintError {}
 
+/// A [`HintError::Parameter`] for argument `arg`, which was expected to be `expected`.
+pub(crate) fn parameter(
+    arg: &'static str,
+    expected: &'static str,
+    got: impl ToString,
+) -> HintError {
+    HintError::Parameter {
+        arg,
+        expected,
+        got: got.to_string(),
+    }
+}
+
 /// Checks that `buf` holds exactly `expected` elements.
 pub(crate) fn check_len<T>(arg: &'static str, buf: &[T], expected: usize) -> Result<(), HintError> {
     if buf.len() == expected {

@@ -21,7 +21,7 @@
 //! hold a nearer hint.
 
 use crate::dims::{for_each_chunk, Dims, Exec};
-use crate::error::{check_len, HintError};
+use crate::error::{check_len, parameter, HintError};
 use crate::sample::is_valid;
 
 /// Settings of [`bilateral_fill`] (see the module docs).
@@ -39,14 +39,6 @@ pub struct FillParams {
     pub color_window: usize,
     /// Scale of the guide's log-depth differences, > 0 (used only with a guide).
     pub guide_sigma: f64,
-}
-
-fn parameter(arg: &'static str, expected: &'static str, got: impl ToString) -> HintError {
-    HintError::Parameter {
-        arg,
-        expected,
-        got: got.to_string(),
-    }
 }
 
 impl FillParams {

@@ -36,7 +36,7 @@ use rayon::prelude::*;
 use crate::bits::{byte_mask, Band, MAX_WINDOW};
 use crate::camera::{Camera, Projector};
 use crate::dims::Exec;
-use crate::error::HintError;
+use crate::error::{parameter, HintError};
 use crate::map::{HintMap, Hit};
 
 /// Parameters of the surface test (clean mode; see the module docs). All but `window`,
@@ -85,14 +85,6 @@ pub struct FilterParams {
     pub relative_depth_gap: f64,
     /// The surface test (clean mode); `None` runs the angle test alone.
     pub surface: Option<SurfaceParams>,
-}
-
-fn parameter(arg: &'static str, expected: &'static str, got: impl ToString) -> HintError {
-    HintError::Parameter {
-        arg,
-        expected,
-        got: got.to_string(),
-    }
 }
 
 fn check_window(arg: &'static str, window: usize) -> Result<(), HintError> {
