@@ -30,7 +30,6 @@ on the consistent scene at 512x640 aggregation + filter within 3x of the copy (i
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 import time
@@ -42,10 +41,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 import hints_reference as ref  # noqa: E402
+from other_core import load_core, using_core  # noqa: E402
 
 from mvg.data import io  # noqa: E402
 from mvg.data.datasets import RGBDSequenceDataset  # noqa: E402
-import mvg.hints  # noqa: E402
 from mvg.hints import SURFACE_TEST, aggregate_hints, sample_hints  # noqa: E402
 
 B, V, DENSITY = 4, 5, 0.03
@@ -203,16 +202,6 @@ def make_scene(name: str, size: tuple[int, int] | None):
     return sequence_scene(folder)
 
 
-def load_core(path: str):
-    """The extension module at ``path`` (another build of ``mvg._core``)."""
-    spec = importlib.util.spec_from_file_location("baseline._core", path)
-    if spec is None or spec.loader is None:
-        raise SystemExit(f"--baseline: {path} is not a Python extension module")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def run_scene(name: str, hints, k, e, repeat: int, reference: bool,
               baseline=None) -> tuple[float, float]:
     """Prints one scene's table; returns ((agg+filter)/agg, (agg+filter)/copy), both medians of
@@ -222,13 +211,9 @@ def run_scene(name: str, hints, k, e, repeat: int, reference: bool,
 
     def core(filt, surface=True, threads=1, module=None):
         def run():
-            current = mvg.hints._core
-            mvg.hints._core = current if module is None else module
-            try:
+            with using_core(module):
                 aggregate_hints(hints, k, e, filter=filt, num_threads=threads,
                                 surface_test=surface)
-            finally:
-                mvg.hints._core = current
         return run
 
     fns = {

@@ -118,6 +118,29 @@ fn box_mean(
     out
 }
 
+/// A neighbour of a pixel in the search's total order: `squared distance << 32 | index` (the
+/// hint's row-major rank), so that one integer comparison orders by distance, then by index.
+type Key = u128;
+
+#[inline(always)]
+fn key(d2: i64, index: u32) -> Key {
+    ((d2 as u128) << 32) | Key::from(index)
+}
+
+/// The squared distance and the hint index of a [`Key`].
+#[inline(always)]
+fn unkey(k: Key) -> (i64, usize) {
+    ((k >> 32) as i64, (k as u32) as usize)
+}
+
+/// A hint as the search reads it: its pixel and its index (row-major rank).
+#[derive(Clone, Copy, Default)]
+struct Member {
+    row: i64,
+    col: i64,
+    index: u32,
+}
+
 /// The hints of one map, with what the fill reads of each, and a grid of cells over them.
 struct Hints {
     rows: Vec<i64>,
@@ -133,7 +156,7 @@ struct Hints {
     grid_cols: usize,
     /// Hints of cell `i` are `members[start[i]..start[i + 1]]`, in row-major order.
     start: Vec<usize>,
-    members: Vec<u32>,
+    members: Vec<Member>,
 }
 
 impl Hints {
@@ -172,10 +195,15 @@ impl Hints {
             start[i + 1] += start[i];
         }
         let mut next = start.clone();
-        let mut members = vec![0u32; values.len()];
+        // Members in cell order (a counting sort), each cell's in row-major order.
+        let mut members = vec![Member::default(); values.len()];
         for i in 0..values.len() {
             let c = cell_of(i);
-            members[next[c]] = i as u32;
+            members[next[c]] = Member {
+                row: rows[i],
+                col: cols[i],
+                index: i as u32,
+            };
             next[c] += 1;
         }
         Self {
@@ -192,23 +220,23 @@ impl Hints {
         }
     }
 
-    /// Offers the hints of grid cell `(gy, gx)` (skipped when outside the grid) to `best`, the
-    /// `k` nearest of pixel `(v, u)` so far.
+    /// Offers the hints of the grid cells `gx0 ..= gx1` of grid row `gy` (both within the
+    /// grid) to `best`, the `k` nearest of pixel `(v, u)` so far, ascending.
     #[inline(always)]
-    fn offer(
+    fn offer_cells(
         &self,
-        (gy, gx): (i64, i64),
+        gy: usize,
+        (gx0, gx1): (usize, usize),
         (v, u): (i64, i64),
         k: usize,
-        best: &mut Vec<(i64, u32)>,
+        best: &mut Vec<Key>,
     ) {
-        if gy < 0 || gx < 0 || gy >= self.grid_rows as i64 || gx >= self.grid_cols as i64 {
-            return;
-        }
-        let cell = gy as usize * self.grid_cols + gx as usize;
-        for &i in &self.members[self.start[cell]..self.start[cell + 1]] {
-            let (dv, du) = (self.rows[i as usize] - v, self.cols[i as usize] - u);
-            let key = (dv * dv + du * du, i);
+        // The cells of a grid row are consecutive, and so are their members.
+        let first = gy * self.grid_cols;
+        let members = &self.members[self.start[first + gx0]..self.start[first + gx1 + 1]];
+        for m in members {
+            let (dv, du) = (m.row - v, m.col - u);
+            let key = key(dv * dv + du * du, m.index);
             if best.len() == k {
                 if key >= best[k - 1] {
                     continue;
@@ -226,13 +254,14 @@ impl Hints {
         }
     }
 
-    /// The `k` nearest hints of pixel `(v, u)` into `best`, as `(squared distance, index)`
-    /// ascending (see the module docs for the order).
-    fn nearest(&self, v: i64, u: i64, k: usize, best: &mut Vec<(i64, u32)>) {
+    /// The `k` nearest hints of pixel `(v, u)` into `best` as [`Key`]s, ascending (see the
+    /// module docs for the order).
+    fn nearest(&self, v: i64, u: i64, k: usize, best: &mut Vec<Key>) {
         best.clear();
         let c = self.cell as i64;
         let (cy, cx) = (v / c, u / c);
-        let reach = self.grid_rows.max(self.grid_cols) as i64;
+        let (rows, cols) = (self.grid_rows as i64, self.grid_cols as i64);
+        let reach = rows.max(cols);
         // Pixels from (v, u) to the nearest pixel outside the cells of rings < ring + 1.
         let margin = (u - cx * c)
             .min(v - cy * c)
@@ -243,18 +272,23 @@ impl Hints {
             // Every hint of ring `ring` or beyond is at least (ring - 1) c + margin px away.
             if ring > 0 && best.len() == k {
                 let bound = (ring - 1) * c + margin;
-                if best[k - 1].0 < bound * bound {
+                if unkey(best[k - 1]).0 < bound * bound {
                     break;
                 }
             }
-            for gy in cy - ring..=cy + ring {
+            // The ring's cells inside the grid: its top and bottom rows whole, its side
+            // columns between them, row by row (the order does not change the result).
+            let (gx0, gx1) = ((cx - ring).max(0), (cx + ring).min(cols - 1));
+            for gy in (cy - ring).max(0)..=(cy + ring).min(rows - 1) {
                 if (gy - cy).abs() == ring {
-                    for gx in cx - ring..=cx + ring {
-                        self.offer((gy, gx), (v, u), k, best);
-                    }
+                    self.offer_cells(gy as usize, (gx0 as usize, gx1 as usize), (v, u), k, best);
                 } else {
-                    self.offer((gy, cx - ring), (v, u), k, best);
-                    self.offer((gy, cx + ring), (v, u), k, best);
+                    for gx in [cx - ring, cx + ring] {
+                        if (0..cols).contains(&gx) {
+                            let gx = gx as usize;
+                            self.offer_cells(gy as usize, (gx, gx), (v, u), k, best);
+                        }
+                    }
                 }
             }
         }
@@ -307,7 +341,7 @@ struct Fit<'a> {
 
 impl Fit<'_> {
     /// The fitted depth at pixel `p` = `(v, u)` from its neighbours `best`.
-    fn at(&self, p: usize, (v, u): (i64, i64), best: &[(i64, u32)]) -> f64 {
+    fn at(&self, p: usize, (v, u): (i64, i64), best: &[Key]) -> f64 {
         let h = self.hints;
         let lp = self.log_guide.map_or(f64::NAN, |g| g[p]);
         let mut weights = [0.0f64; 64];
@@ -319,8 +353,8 @@ impl Fit<'_> {
             &mut heap
         };
         let mut total = 0.0;
-        for (w, &(d2, i)) in weights.iter_mut().zip(best) {
-            let i = i as usize;
+        for (w, &neighbour) in weights.iter_mut().zip(best) {
+            let (d2, i) = unkey(neighbour);
             let gap: f64 = (0..self.channels)
                 .map(|c| {
                     let d = h.colours[i * self.channels + c] - self.colours[c * self.pixels + p];
@@ -337,8 +371,8 @@ impl Fit<'_> {
         }
         let (mut m, mut r) = ([[0.0f64; 3]; 3], [0.0f64; 3]);
         let mut mean = 0.0;
-        for (&w, &(_, i)) in weights.iter().zip(best) {
-            let i = i as usize;
+        for (&w, &neighbour) in weights.iter().zip(best) {
+            let (_, i) = unkey(neighbour);
             let w = w / total;
             let x = (h.cols[i] - u) as f64 / self.spacing;
             let y = (h.rows[i] - v) as f64 / self.spacing;
@@ -545,17 +579,19 @@ mod tests {
             let set = Hints::new(&hints, &colours, 1, None, (h, w), cell);
             let n = set.values.len();
             let mut best = Vec::new();
-            for (v, u) in [(0, 0), (11, 15), (22, 30), (5, 29)] {
-                for k in [1, 4, n] {
+            // Every pixel, so that every pruned cell and ring bound is met at some distance.
+            for (v, u) in (0..h as i64).flat_map(|v| (0..w as i64).map(move |u| (v, u))) {
+                for k in [1, 4, 12, n] {
                     set.nearest(v, u, k, &mut best);
-                    let mut all: Vec<(i64, u32)> = (0..n)
+                    let mut all: Vec<(i64, usize)> = (0..n)
                         .map(|i| {
                             let (dv, du) = (set.rows[i] - v, set.cols[i] - u);
-                            (dv * dv + du * du, i as u32)
+                            (dv * dv + du * du, i)
                         })
                         .collect();
                     all.sort();
-                    assert_eq!(best, all[..k], "cell {cell}, pixel ({v}, {u}), k {k}");
+                    let got: Vec<(i64, usize)> = best.iter().map(|&b| unkey(b)).collect();
+                    assert_eq!(got, all[..k], "cell {cell}, pixel ({v}, {u}), k {k}");
                 }
             }
         }
