@@ -38,7 +38,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+# The test references, and this folder also when loaded by path (as tests/test_hints_conflicts.py does).
+sys.path[:0] = [str(ROOT / "tests"), str(ROOT / "bench")]
 
 import hints_reference as ref  # noqa: E402
 from other_core import load_core, using_core  # noqa: E402
