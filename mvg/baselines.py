@@ -48,8 +48,8 @@ BASELINES: dict[str, str] = {
 #: edges let the fill reach farther (``spatial`` 0.5), colours averaged over 5x5 pixels weigh less
 #: noisily than one pixel's, log-depth scale 0.07. Chosen on the first 8 HoloLens test keyframes
 #: (0.1 %, 0.5 %, 3 %, scan lines; ``err_rel_0.02_nonhint``) among spatial 0.3-0.6, colour
-#: windows 1-5 and guide scales 0.05-0.2. On ICL-NUIM's exact depth and noise-free images it is
-#: not the best setting: there spatial 0.4 without averaging does 4-7 % better
+#: windows 1-5 and guide scales 0.05-0.2. On ICL-NUIM's exact depth and sharp rendered images it
+#: is not the best setting: there spatial 0.4 without averaging does 4-7 % better
 #: (``docs/results/density.md``).
 BILATERAL_MVS = {**BILATERAL, "spatial": 0.5, "color_window": 5, "guide_sigma": 0.07}
 

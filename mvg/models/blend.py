@@ -45,6 +45,8 @@ from torch import nn
 
 from mvg.models.base import MVSModel, check_batch, wrapper_run_config
 from mvg.models.common import masked_log_l1
+from mvg.models.layers import ConvBnReLU
+from mvg.modulation import GuidanceConfig
 
 #: The dense priors of :attr:`HintBlend.Config.prior`.
 PRIORS: dict[str, str] = {
@@ -52,8 +54,6 @@ PRIORS: dict[str, str] = {
     "bilateral": "plane fits to each pixel's nearest hints, weighted by distance and colour similarity",
     "bilateral_mvs": "the same, weighted also by similarity in the network's depth",
 }
-from mvg.models.layers import ConvBnReLU
-from mvg.modulation import GuidanceConfig
 
 #: Windows (pixels) of the local hint-density features.
 _DENSITY_WINDOWS = (15, 63)
