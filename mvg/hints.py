@@ -53,6 +53,9 @@ DEFAULT_RELATIVE_DEPTH_GAP = 0.02
 REFERENCE_DEPTH_GAP = 3.0
 #: Largest filter window (the core keeps one bit per window row in a 64-bit word).
 MAX_WINDOW = 63
+#: Most threads a call may ask for (as the core's binding): above it, starting them would take
+#: minutes, not fail.
+MAX_THREADS = 1024
 #: Settings of the clean filter's surface test (see :func:`filter_hints`): a projected hint
 #: must agree with a plane (in inverse depth) fitted to the reference view's own hints in the
 #: ``window x window`` box around it that lie within ``gate`` of its depth, weighted by
@@ -165,10 +168,10 @@ def _check_threads(num_threads: Any) -> int | None:
         return None
     if isinstance(num_threads, bool) or not isinstance(num_threads, numbers.Integral):
         raise TypeError(
-            f"num_threads: expected a positive integer or None, got {type(num_threads).__name__}"
+            f"num_threads: expected an integer in [1, {MAX_THREADS}] or None, got {type(num_threads).__name__}"
         )
-    if int(num_threads) < 1:
-        raise ValueError(f"num_threads: expected a positive integer or None, got {num_threads}")
+    if not 1 <= int(num_threads) <= MAX_THREADS:
+        raise ValueError(f"num_threads: expected an integer in [1, {MAX_THREADS}] or None, got {num_threads}")
     return int(num_threads)
 
 

@@ -404,6 +404,10 @@ def test_bilateral_fill_errors_name_the_argument() -> None:
                         ("color_window", 4), ("guide_sigma", 0.0), ("spatial", float("nan"))):  # fmt: skip
         with pytest.raises(ValueError, match=f"{name}: expected"):
             bilateral_fill(hints, image, **{name: value})
+    stained = image.copy()
+    stained[2, 1, 3] = np.inf
+    with pytest.raises(ValueError, match=r"image: expected finite colours, got inf at sample 0, channel 2, row 1, column 3"):
+        bilateral_fill(hints, stained)
     with pytest.raises(ValueError, match=r"guide: expected a depth map shaped like the hints \[4, 5\]"):
         bilateral_fill(hints, image, guide=hints[:3])
     with pytest.raises(ValueError, match=r"guide: expected \[1, 4, 5\] depth"):

@@ -479,6 +479,9 @@ def _bad_calls():
          ["relative_depth_gap"]),
         ("zero threads", lambda: H.aggregate_hints(d, k, e, num_threads=0), ValueError,
          ["num_threads"]),
+        # A million threads is not refused by the system: starting them took minutes.
+        ("a million threads", lambda: H.sample_hints(d, 0.1, seed=0, num_threads=10**6),
+         ValueError, ["num_threads", "[1, 1024]"]),
         ("complex hints", lambda: H.aggregate_hints(d.astype(complex), k, e), TypeError,
          ["hints", "dtype"]),
         ("string depth", lambda: H.sample_hints("depth", 0.1, seed=0), TypeError, ["depth"]),
@@ -496,6 +499,16 @@ def test_bad_input_raises_a_clear_error(case):
         call()
     for word in words:
         assert word in str(info.value), f"{name}: {info.value}"
+
+
+def test_the_binding_refuses_a_thread_count_itself():
+    # mvg.hints checks first; the binding must not trust it (a caller of mvg._core directly).
+    from mvg import _core
+
+    depth = np.ones((1, 1, 4, 5), np.float32)
+    for threads in (0, 1025):
+        with pytest.raises(ValueError, match=r"num_threads: expected an integer in \[1, 1024\] or None"):
+            _core.sample_hints(depth, 0.5, 0, "uniform", 0.0, 0.0, threads)
 
 
 def test_bad_input_never_crashes_the_interpreter():

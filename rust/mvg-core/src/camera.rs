@@ -56,7 +56,8 @@ pub fn intrinsics_from_slice(
     let det = k.determinant();
     if !(det.abs() > 1e-12 * scale * scale * scale) {
         return Err(err(format!(
-            "is singular (determinant {det:e}); expected an invertible 3x3 matrix"
+            "is singular or ill-conditioned (determinant {det:e} with entries up to {scale:e}); \
+             expected an invertible 3x3 matrix with focal lengths in pixels"
         )));
     }
     let k_inv = k
@@ -220,6 +221,15 @@ mod tests {
             "{e}"
         );
         assert!(e.to_string().contains("singular"), "{e}");
+        // A focal length of 1e30 px: the determinant is large, the matrix ill-conditioned.
+        let huge = [1e30, 0., 320., 0., 1e30, 240., 0., 0., 1.];
+        let e = intrinsics_from_slice(&huge, 0, 0).unwrap_err().to_string();
+        assert!(
+            e.contains(
+                "ill-conditioned (determinant 1.0000000000000001e60 with entries up to 1e30)"
+            ),
+            "{e}"
+        );
         let nan = [f64::NAN, 0., 320., 0., 500., 240., 0., 0., 1.];
         assert!(intrinsics_from_slice(&nan, 0, 0)
             .unwrap_err()

@@ -421,6 +421,7 @@ pub fn bilateral_fill(
     check_len("hints", input.hints, dims.batch * n)?;
     let image_len = dims.batch * n * input.channels;
     check_len("image", input.image, image_len)?;
+    check_colours(input.image, input.channels, dims)?;
     if let Some(g) = input.guide {
         check_len("guide", g, dims.batch * n)?;
     }
@@ -441,6 +442,28 @@ pub fn bilateral_fill(
         );
     }
     Ok(())
+}
+
+/// Refuses an image with a NaN or infinite value: its colour weights would make every fit
+/// that sees the pixel NaN, silently.
+fn check_colours(image: &[f32], channels: usize, dims: Dims) -> Result<(), HintError> {
+    match image.iter().position(|c| !c.is_finite()) {
+        None => Ok(()),
+        Some(i) => {
+            let n = dims.pixels();
+            let (sample, channel, pixel) = (i / (n * channels), (i / n) % channels, i % n);
+            Err(HintError::Value {
+                arg: "image",
+                problem: format!(
+                    "expected finite colours, got {} at sample {sample}, channel {channel}, \
+                     row {}, column {}",
+                    image[i],
+                    pixel / dims.width,
+                    pixel % dims.width
+                ),
+            })
+        }
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -677,6 +700,18 @@ mod tests {
         assert!(err
             .to_string()
             .starts_with("color_window: expected an odd integer"));
+        // A NaN colour is named where it is (channel 1, pixel 13 = row 2, column 3).
+        let mut stained = grey.clone();
+        stained[20 + 13] = f32::NAN;
+        let input = FillInput {
+            image: &stained,
+            ..input
+        };
+        let err = bilateral_fill(input, d, &p, Exec::Serial, &mut out).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "image: expected finite colours, got NaN at sample 0, channel 1, row 2, column 3"
+        );
     }
 
     #[test]

@@ -73,12 +73,16 @@ fn pool(threads: usize) -> Result<Arc<rayon::ThreadPool>, String> {
     Ok(pool)
 }
 
+/// Most threads a call may ask for: far above any machine's cores, far below a count whose
+/// start would take minutes (a million threads is not refused by the system, it is slow).
+const MAX_THREADS: usize = 1024;
+
 /// Threads to use: `None` means all available cores.
 fn resolve_threads(num_threads: Option<usize>) -> PyResult<usize> {
     match num_threads {
-        Some(0) => Err(value_error(
-            "num_threads: expected a positive integer or None, got 0".into(),
-        )),
+        Some(n) if n == 0 || n > MAX_THREADS => Err(value_error(format!(
+            "num_threads: expected an integer in [1, {MAX_THREADS}] or None, got {n}"
+        ))),
         Some(n) => Ok(n),
         None => Ok(std::thread::available_parallelism().map_or(1, |n| n.get())),
     }
