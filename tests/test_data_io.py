@@ -72,6 +72,9 @@ def test_cam_file_depth_lines(tmp_path, line, expected):
         ("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n", "no 'extrinsic' section"),
         ("extrinsic\n1 0 0 0\n0 1 0 0\n0 0 1\n", "truncated cam file: no 'intrinsic' section \\(11 numbers"),  # 11 numbers
         (_cam_text("425 abc"), "'abc' is not a number"),
+        (_cam_text("5 -2 192"), r"expected 0 <= depth_min < depth_max, got the range 5 \.\. -377"),
+        (_cam_text("-1 2"), r"got the range -1 \.\. 2"),
+        (_cam_text("425 0"), r"got the range 425 \.\. 425"),
         (_cam_text("425 935").replace("0 0 0 1\n", "0 0 1 1\n", 1), "last row"),
         (_cam_text("425 935").replace("1 0 0 0\n", "2 0 0 0\n", 1), "not a rigid transform"),
         (_cam_text("425 935").replace("2892.33", "-2892.33"), "fx, fy > 0"),
@@ -163,6 +166,7 @@ def test_pfm_round_trip(tmp_path, shape):
         (b"P6\n5 4\n255\n" + bytes(60), "not a PFM file"),
         (b"Pf\n5 x\n-1\n" + bytes(80), "malformed PFM header"),
         (b"Pf\n0 4\n-1\n", "malformed PFM header"),
+        (b"Pf\n4 3\nnan\n" + bytes(48), "malformed PFM header: size 4x3, scale nan"),
     ],
 )
 def test_pfm_corrupt(tmp_path, data, problem):
@@ -324,3 +328,24 @@ def test_shared_rgbd_files_parse(shared_data):
     np.testing.assert_allclose(traj[0], np.eye(4), atol=1e-8)
     info = io.read_intrinsics_json(icl / "camera_intrinsic.json")
     assert (info.width, info.height, info.depth_scale) == (640, 480, 1000.0)
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_sparse_points_rasterize_to_the_nearest_pixel_and_depth() -> None:
+    from mvg.data.transforms import rasterize_points
+
+    uv = np.array([
+        [1.2, 0.9],      # -> (row 1, col 1)
+        [0.8, 1.4],      # same pixel, nearer: kept
+        [3.0, 2.0],      # (2, 3)
+        [3.6, 2.0],      # off the 4-wide image
+        [-0.6, 0.0],     # off the image
+        [np.nan, 1.0],   # a corrupt position: dropped, no cast warning
+        [1e300, 1.0],
+        [2.0, -np.inf],
+        [0.0, 0.0],      # invalid depth: dropped
+    ])  # fmt: skip
+    depth = np.array([2.0, 1.5, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 0.0], np.float32)
+    want = np.zeros((3, 4), np.float32)
+    want[1, 1], want[2, 3] = 1.5, 3.0
+    np.testing.assert_array_equal(rasterize_points(uv, depth, 3, 4), want)

@@ -183,6 +183,8 @@ def read_cam_file(path: str | Path) -> CamFile:
             raise DataError(path, f"depth line: number of planes must be a positive integer, got {depth[2]}")
         num = int(depth[2])
         dmax = float(depth[3]) if len(depth) == 4 else dmin + interval * (num - 1)
+    if not (dmin >= 0 and dmax > dmin):
+        raise DataError(path, f"depth line: expected 0 <= depth_min < depth_max, got the range {dmin:g} .. {dmax:g}")
     return CamFile(cam_from_world, intrinsics, dmin, dmax, interval, num)
 
 
@@ -303,7 +305,7 @@ def _pfm_header(path: Path, data: bytes) -> tuple[int, int, int, float, int]:
         scale = float(scale_text)
     except ValueError:
         raise DataError(path, f"malformed PFM header: {dims!r} {scale_text!r}") from None
-    if width <= 0 or height <= 0 or scale == 0:
+    if width <= 0 or height <= 0 or not (scale != 0 and math.isfinite(scale)):  # its sign is the byte order
         raise DataError(path, f"malformed PFM header: size {width}x{height}, scale {scale}")
     return height, width, channels, scale, pos
 

@@ -95,8 +95,10 @@ def rasterize_points(uv: np.ndarray, depth: np.ndarray, height: int, width: int)
     out = np.zeros((height, width), np.float32)
     if uv.shape[0] == 0:
         return out
-    cols = np.rint(uv[:, 0]).astype(np.int64)
-    rows = np.rint(uv[:, 1]).astype(np.int64)
+    # NaN, inf and far-off positions are dropped before the cast, which they would overflow.
+    castable = (np.abs(uv) < 2.0**31).all(axis=1)
+    cols = np.rint(np.where(castable, uv[:, 0], -1.0)).astype(np.int64)
+    rows = np.rint(np.where(castable, uv[:, 1], -1.0)).astype(np.int64)
     keep = (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width) & np.isfinite(depth) & (depth > 0)
     flat = rows[keep] * width + cols[keep]
     values = depth[keep].astype(np.float32)
