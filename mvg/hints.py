@@ -304,7 +304,7 @@ def sample_hints(
             hint pushed to ``<= 0`` is dropped.
         outliers: fraction of kept hints replaced by a depth drawn uniformly between the
             view's smallest and largest valid depth.
-        num_threads: worker threads (None: all cores; 1: serial).
+        num_threads: worker threads (None: all cores; 1: serial; at most 1024).
 
     Returns:
         Hints with the shape of ``depth``, float32, 0 where there is no hint.
@@ -364,7 +364,7 @@ def aggregate_hints(
             non-hint source pixels erase the pixel of their epipole, and the filter is their
             7x7 Zhao test (KITTI extrinsics, epsilon in raw depth units, thresholds 0.1/0.01).
             Camera math stays f64, so values can differ from their float32 ones in the last bit.
-        num_threads: worker threads (None: all cores; 1: serial).
+        num_threads: worker threads (None: all cores; 1: serial; at most 1024).
         return_source: also return the view index of every hint (``-1`` none, 0 reference).
 
     Returns:
@@ -560,7 +560,7 @@ def bilateral_fill(
         guide: ``None``, or a depth map shaped like ``hints``.
         neighbors: hints per fit (>= 1); spatial, color, guide_sigma: scales (> 0);
         ridge: slope penalty (>= 0); color_window: odd box side (>= 1).
-        num_threads: ``None`` (all cores) or a positive integer (1: no pool); the result is
+        num_threads: ``None`` (all cores) or an integer in [1, 1024] (1: no pool); the result is
             the same either way.
 
     Returns:
