@@ -22,6 +22,7 @@ The geometric test runs in float64 regardless of the input dtype (a 1 px test on
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -221,6 +222,13 @@ def prune_points(points: np.ndarray, radius: float) -> np.ndarray:
     """``[N]`` bool keep-mask: a point is dropped when a later-indexed point lies within ``radius``."""
     from scipy.spatial import cKDTree
 
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points: expected [N, 3] points, got shape {list(points.shape)}")
+    if not np.isfinite(points).all():
+        raise ValueError("points: contains non-finite coordinates")
+    if not (0 < radius < math.inf):
+        raise ValueError(f"radius: expected a finite distance > 0, got {radius}")
     keep = np.ones(len(points), dtype=bool)
     if len(points) < 2:
         return keep

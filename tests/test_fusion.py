@@ -169,6 +169,12 @@ def test_confidence_threshold_masks_pixels():
 def test_prune_drops_earlier_duplicates():
     pts = np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 0, 0], [5.05, 0, 0], [5.1, 0, 0]])
     assert prune_points(pts, 0.2).tolist() == [False, True, False, False, True]
+    for bad, words in (((pts, -1.0), "radius: expected a finite distance > 0, got -1.0"),
+                       ((pts, float("nan")), "radius: expected"),
+                       ((pts[:, :2], 0.2), r"points: expected \[N, 3\] points, got shape \[5, 2\]"),
+                       ((pts * np.nan, 0.2), "points: contains non-finite coordinates")):  # fmt: skip
+        with pytest.raises(ValueError, match=words):
+            prune_points(*bad)
 
 
 def test_fusion_config_is_checked():
