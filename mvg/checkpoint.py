@@ -40,8 +40,9 @@ VERSION = 1
 _REQUIRED = ("model", "state_dict", "step")
 
 
-def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
-    """The network inside a DistributedDataParallel / DataParallel wrapper."""
+def _unwrap(model: torch.nn.Module) -> Any:
+    """The network inside a DistributedDataParallel / DataParallel wrapper (an MVSModel, checked
+    by its callers where it matters)."""
     return getattr(model, "module", model)
 
 

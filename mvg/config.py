@@ -53,6 +53,7 @@ def parse_stages(value: Any) -> tuple[int, ...] | None:
     """``"all"`` / None -> None (every stage); ``"1,3"``, ``3`` or ``[1, 3]`` -> ``(1, 3)``."""
     if value is None or (isinstance(value, str) and value.strip().lower() == "all"):
         return None
+    parts: list[Any]
     if isinstance(value, str):
         parts = [p for p in value.replace(" ", "").split(",") if p]
     elif isinstance(value, int) and not isinstance(value, bool):
@@ -97,7 +98,7 @@ class ModelConfig:
     def guidance_config(self):  # -> mvg.modulation.GuidanceConfig (torch import deferred)
         from mvg.modulation import GuidanceConfig
 
-        return GuidanceConfig(k=self.k, c=self.c, c_units=self.c_units, downsample=self.downsample, stages=self.stages)  # type: ignore[arg-type]
+        return GuidanceConfig(k=self.k, c=self.c, c_units=self.c_units, downsample=self.downsample, stages=self.stages)
 
 
 @dataclass(frozen=True)

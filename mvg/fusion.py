@@ -365,7 +365,10 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         raise DataError(path, f"not a readable PLY file: {exc}") from None
     if isinstance(cloud, trimesh.Scene) and not cloud.geometry:  # a PLY with no vertices
         return np.zeros((0, 3)), None
-    points = np.asarray(cloud.vertices, dtype=np.float64)
+    vertices = getattr(cloud, "vertices", None)
+    if vertices is None:
+        raise DataError(path, f"holds a {type(cloud).__name__}, expected one point cloud or mesh")
+    points = np.asarray(vertices, dtype=np.float64)
     colors = getattr(cloud, "colors", None)
     if colors is None or len(colors) != len(points):
         return points, None

@@ -37,7 +37,10 @@ def scale_intrinsics(intrinsics: ArrayT, scale: float | tuple[float, float]) -> 
         ``[..., 3, 3]`` copy whose first row is multiplied by ``scale_x`` and second by ``scale_y``.
     """
     _check_tail(intrinsics, "intrinsics", (3, 3))
-    sx, sy = (scale, scale) if np.isscalar(scale) else scale  # type: ignore[misc]
+    if isinstance(scale, (int, float, np.integer, np.floating)):
+        sx = sy = float(scale)
+    else:
+        sx, sy = (float(s) for s in scale)
     out = intrinsics.clone() if isinstance(intrinsics, torch.Tensor) else intrinsics.copy()
     out[..., 0, :] *= sx
     out[..., 1, :] *= sy

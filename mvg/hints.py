@@ -30,7 +30,7 @@ import numpy as np
 from mvg import _core
 
 if TYPE_CHECKING:
-    from mvg._core import FilterSettings, SurfaceSettings
+    from mvg._core import FillSettings, FilterSettings, SurfaceSettings
 
 __all__ = [
     "BILATERAL",
@@ -79,7 +79,7 @@ SURFACE_TEST: SurfaceSettings = {
 #: (fmvg hints at 0.1 %, 0.5 %, 3 % and 3 % on scan lines; session 9, ``err_rel_0.02_nonhint``):
 #: ``spatial`` 0.3 suits sparse uniform hints best, 0.5 scan lines; colour 0.1-0.3 all within 1 %.
 #: ``guide_sigma`` applies only with a ``guide`` (see :data:`mvg.baselines.BILATERAL_MVS`).
-BILATERAL = {"neighbors": 12, "spatial": 0.4, "color": 0.15, "ridge": 1e-2, "color_window": 1, "guide_sigma": 0.07}
+BILATERAL: FillSettings = {"neighbors": 12, "spatial": 0.4, "color": 0.15, "ridge": 1e-2, "color_window": 1, "guide_sigma": 0.07}
 
 
 # ----------------------------------------------------------------------------- conversions
@@ -512,7 +512,7 @@ def filter_hints(
 
 
 def _check_positive(name: str, value: Any, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (0 < value < float("inf")):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (0 < float(value) < float("inf")):
         raise ValueError(f"{name}: expected {what}, got {value!r}")
     return float(value)
 
@@ -589,7 +589,7 @@ def bilateral_fill(
         if guides.shape != maps.shape:
             raise ValueError(f"guide: expected a depth map shaped like the hints {_shape_str(maps.shape)}, got {_shape_str(guides.shape)}")
         guides = guides.reshape(stack.shape)
-    settings = {"neighbors": neighbors, "spatial": spatial, "color": color, "ridge": ridge,
+    settings: FillSettings = {"neighbors": neighbors, "spatial": spatial, "color": color, "ridge": ridge,
                 "color_window": color_window, "guide_sigma": guide_sigma}  # fmt: skip
     out = _core.bilateral_fill(stack, pictures.reshape(b, 3, height, width), guides, settings, threads)
     return _like(np.ascontiguousarray(out.reshape(maps.shape)), hints)

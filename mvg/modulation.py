@@ -135,6 +135,7 @@ def _gaussian(hypotheses: torch.Tensor, hints: torch.Tensor, width: float | torc
     buffer updated in place (each temporary of that size costs as much as the math)."""
     hypotheses = hypotheses.detach()
     hints = hints.detach().to(hypotheses.dtype)
+    scale: torch.Tensor | float
     if isinstance(width, torch.Tensor):
         scale = -0.5 / width.detach().to(hypotheses.dtype).square()
     else:
@@ -317,7 +318,7 @@ def guide_volume(
         The (possibly) modulated volume.
     """
     found = _stage_hints(hints, (volume.shape[-2], volume.shape[-1]), config, stage, interval, depth_range)
-    if found is None:
+    if found is None or config is None:  # config is set whenever hints were found
         return volume
     stage_hints, width = found
     return modulate_volume(volume, hypotheses, stage_hints, k=config.k, width=width, form=form, inplace=inplace)

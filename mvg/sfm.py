@@ -229,7 +229,8 @@ def model_from_reconstruction(reconstruction: pycolmap.Reconstruction) -> SfmMod
     if not images:
         raise ValueError("reconstruction: expected at least one registered image, got none")
     point_row: dict[int, int] = {}
-    points_xyz, track_length = [], []
+    points_xyz: list[np.ndarray] = []
+    track_length: list[int] = []
     intrinsics, poses, sizes = [], [], []
     obs_view, obs_point, obs_uv = [], [], []
     for view, image in enumerate(images):

@@ -33,7 +33,7 @@ import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
@@ -43,6 +43,10 @@ from mvg.config import DataConfig, ExperimentConfig, dump_config, from_dict, to_
 from mvg.errors import CheckpointError
 from mvg.evaluate import DepthMetrics, to_device
 from mvg.fsutil import atomic_write_text
+
+if TYPE_CHECKING:
+    from mvg.data import MVSDataset, RGBDSequenceDataset
+    from mvg.models import MVSModel
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +58,7 @@ CONFIG_NAME = "config.yaml"
 # ----------------------------------------------------------------------------- data
 
 
-def build_dataset(data: DataConfig, *, split: str | None = None) -> Dataset:
+def build_dataset(data: DataConfig, *, split: str | None = None) -> MVSDataset | RGBDSequenceDataset:
     """The dataset a :class:`DataConfig` describes.
 
     ``split`` is used when ``data.split`` is None and the root has that list (``train.txt``...):
@@ -127,7 +131,7 @@ def epoch_batches(dataset: Dataset, *, epoch: int, batch_size: int, seed: int, d
 
     Every rank gets the same number of full batches (the tail of the permutation is dropped).
     """
-    sampler = DistributedSampler(
+    sampler: DistributedSampler[int] = DistributedSampler(
         dataset, num_replicas=dist.world_size, rank=dist.rank, shuffle=True, seed=seed, drop_last=True
     )
     sampler.set_epoch(epoch)
@@ -139,7 +143,7 @@ def epoch_batches(dataset: Dataset, *, epoch: int, batch_size: int, seed: int, d
 def _loader(dataset: Dataset, batches: Sequence[Sequence[int]], *, workers: int, seed: int, pin: bool) -> DataLoader:
     return DataLoader(
         dataset,
-        batch_sampler=list(batches),
+        batch_sampler=[list(batch) for batch in batches],
         num_workers=workers,
         pin_memory=pin,
         # a private generator: creating a loader must not draw from the global torch RNG
@@ -245,7 +249,7 @@ class TrainResult:
     loss: float
 
 
-def build_network(config: ExperimentConfig) -> torch.nn.Module:
+def build_network(config: ExperimentConfig) -> MVSModel:
     """The network of ``config``, initialised from ``train.seed`` (the global RNG is left as it was)."""
     from mvg.models import build_model
 
@@ -270,7 +274,7 @@ def with_init_options(config: ExperimentConfig, checkpoint: Mapping[str, Any]) -
 
     saved = checkpoint["model"].get("config") or {}
     defaults = {
-        f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[operator]
         for f in dataclasses.fields(model_class(config.model.name).Config)  # type: ignore[attr-defined]
         if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
     }

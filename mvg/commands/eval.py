@@ -22,6 +22,7 @@ import json
 import logging
 import math
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -162,13 +163,14 @@ def run(args: argparse.Namespace) -> int:
     dataset = build_dataset(data, split="test")  # test.txt of a dataset root, unless --split
     if len(dataset) == 0:
         raise ValueError(f"data: {args.data} has no samples to evaluate")
+    samples: Any = dataset
     if args.limit is not None:
         if args.limit < 1:
             raise ValueError(f"limit: expected >= 1 samples, got {args.limit}")
         from torch.utils.data import Subset
 
-        dataset = Subset(dataset, range(min(args.limit, len(dataset))))
-    loader = make_loader(dataset, batch_size=args.batch_size, workers=args.workers)
+        samples = Subset(dataset, range(min(args.limit, len(dataset))))
+    loader = make_loader(samples, batch_size=args.batch_size, workers=args.workers)
     metrics = evaluate(model, loader, device=device, amp=device.type == "cuda", save_dir=args.save)
     print(format_table(metrics, title=describe(model, data)))
     if args.json is not None:

@@ -127,11 +127,13 @@ def build_config(args: argparse.Namespace) -> tuple[Any, str | Path | bool | Non
         if value is not None:
             overrides[key] = value
     base = ExperimentConfig()
-    resume: str | Path | bool | None = args.resume
-    if resume is True:  # the run's own last checkpoint
+    resume: str | Path | None
+    if args.resume is True:  # the run's own last checkpoint
         resume = Path(overrides.get("train.out", base.train.out)) / CHECKPOINT_NAME
         if not resume.is_file():
             raise CheckpointError(f"{resume}: no checkpoint to resume (give --resume CKPT or the run's --out)")
+    else:
+        resume = args.resume
     if resume is not None:
         ckpt = load_checkpoint(resume)
         if ckpt.get("config") is None:

@@ -464,7 +464,7 @@ def write_sparse_points(
         track_length: ``[N]`` integer track lengths (>= 1).
         reproj_error: ``[N]`` reprojection errors in pixels (>= 0).
     """
-    arrays = {
+    arrays: dict[str, np.ndarray] = {
         "uv": np.asarray(uv, dtype=np.float64),
         "depth": np.asarray(depth, dtype=np.float32),
         "track_length": np.asarray(track_length),
@@ -489,7 +489,7 @@ def write_sparse_points(
     if not np.all(np.isfinite(arrays["reproj_error"]) & (arrays["reproj_error"] >= 0)):
         raise ValueError("reproj_error: expected finite values >= 0")
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
+    np.savez_compressed(buffer, uv=arrays["uv"], depth=arrays["depth"], track_length=arrays["track_length"], reproj_error=arrays["reproj_error"])
     atomic_write_bytes(path, buffer.getvalue())
 
 

@@ -226,8 +226,8 @@ def _hit_distance(prim: Primitive, origin: np.ndarray, dirs: np.ndarray) -> np.n
             inv = 1.0 / d
             t1 = (-half - o[:, None]) * inv
             t2 = (half - o[:, None]) * inv
-            t_near = np.fmax.reduce(np.fmin(t1, t2), axis=0)
-            t_far = np.fmin.reduce(np.fmax(t1, t2), axis=0)
+            t_near: np.ndarray = np.fmax.reduce(np.fmin(t1, t2), axis=0)
+            t_far: np.ndarray = np.fmin.reduce(np.fmax(t1, t2), axis=0)
             t = np.where(t_near > _EPS, t_near, t_far)
             return np.where((t_near <= t_far) & (t > _EPS), t, inf)
         # cylinder: side, then the two caps

@@ -100,6 +100,7 @@ class BlendHead(nn.Module):
         self.up = nn.ModuleList([block(channels[i + 1] + channels[i], channels[i]) for i in range(levels)])
         self.out = nn.Conv2d(width, 2, 3, padding=1)
         nn.init.zeros_(self.out.weight)  # starts as the fixed blend w = sigmoid(blend_bias), r = 0
+        assert self.out.bias is not None  # built with a bias
         with torch.no_grad():
             self.out.bias.copy_(torch.tensor([blend_bias, 0.0]))
 
@@ -187,6 +188,7 @@ class HintBlend(MVSModel):
         if not guided:
             raise ValueError("hint_blend: is a guided model (build it with guided=True)")
         super().__init__(config, guided=True)
+        assert config.network is not None  # Config checks it
         self.network = model_from_config(config.network)
         self.config = dataclasses.replace(config, network=self.network.config_dict())
         self.guidance = self.network.guidance  # the hints' modulation is the network's own

@@ -110,6 +110,7 @@ class HintFallback(MVSModel):
         if not guided:
             raise ValueError("fallback: is a guided model (build it with guided=True)")
         super().__init__(config, guided=True)
+        assert config.guided_model is not None and config.unguided_model is not None  # Config checks both
         self.guided_net = model_from_config(config.guided_model)
         self.unguided_net = model_from_config(config.unguided_model)
         # Specs with every field (an older checkpoint's spec may lack newer defaulted ones).

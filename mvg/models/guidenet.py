@@ -442,6 +442,7 @@ class GuideNet(MVSModel):
         prior = config.output == "prior"
         self.depth_branch = GuidedDepthBranch(channels, config.kernel_size, in_channels=3 if prior else 2)
         self.head = nn.Conv2d(channels[0], 2, 3, padding=1)  # depth logit, confidence logit
+        assert self.head.bias is not None  # built with a bias
         if prior:  # the depth logit starts at 0 everywhere: the output starts as the prior
             with torch.no_grad():
                 self.head.weight[0].zero_()
@@ -479,7 +480,11 @@ class GuideNet(MVSModel):
         return torch.cat(channels, dim=1)
 
     def _depth(
-        self, logit: torch.Tensor, depth_min: torch.Tensor, depth_max: torch.Tensor, prior: torch.Tensor | None
+        self,
+        logit: torch.Tensor,
+        depth_min: torch.Tensor,
+        depth_max: torch.Tensor,
+        prior: tuple[torch.Tensor, torch.Tensor] | None,
     ) -> torch.Tensor:
         """``[B, H, W]`` depth from the ``[B, H, W]`` depth logit: ``depth_min + (depth_max -
         depth_min) sigmoid(logit)``, or with ``prior`` (``(prior [B, H, W], has_hints [B])``)

@@ -232,7 +232,7 @@ class MVSNet(MVSModel):
     ) -> torch.Tensor | None:
         """``R'(V_g) - R'(V)`` (``[B, D, h, w]``; ``V`` from ``F'`` with ``guided_features``), zero
         for the samples without a hint; None when no sample has one."""
-        if hints is None or not self.guidance.guides(1):  # guided: it has a guidance config
+        if hints is None or self.guidance is None or self.guided_regularizer is None or not self.guidance.guides(1):
             return None
         has_hints = (hints > 0).flatten(1).any(1)
         if not bool(has_hints.any()):

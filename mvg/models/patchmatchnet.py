@@ -435,6 +435,7 @@ class PatchmatchStage(nn.Module):
     def _offset_conv(channels: int, outputs: int, dilation: int) -> nn.Conv2d:
         """Offsets start at zero: the network begins with the fixed patterns."""
         conv = nn.Conv2d(channels, outputs, 3, padding=dilation, dilation=dilation)
+        assert conv.bias is not None  # built with a bias
         nn.init.zeros_(conv.weight)
         nn.init.zeros_(conv.bias)
         return conv
