@@ -4,13 +4,16 @@ Private: only :mod:`mvg.hints` calls it, after converting and checking the argum
 C-contiguous float32, cameras C-contiguous float64; errors are ``ValueError``.
 """
 
-from typing import TypedDict
+from typing import TypedDict, type_check_only
 
 import numpy as np
 import numpy.typing as npt
 
+__all__ = ["sample_hints", "aggregate_hints", "filter_hints", "bilateral_fill", "derive_seed", "__version__"]
+
 __version__: str
 
+@type_check_only  # the dicts the binding reads; no such class at runtime
 class SurfaceSettings(TypedDict):
     window: int
     gate: float
@@ -19,6 +22,7 @@ class SurfaceSettings(TypedDict):
     sigma: float
     min_extent: float
 
+@type_check_only  # the dicts the binding reads; no such class at runtime
 class FilterSettings(TypedDict):
     window: int
     min_depth_gap: float
@@ -53,6 +57,7 @@ def filter_hints(
     return_source: bool,
     num_threads: int | None,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int32] | None]: ...
+@type_check_only  # the dicts the binding reads; no such class at runtime
 class FillSettings(TypedDict):
     neighbors: int
     spatial: float
