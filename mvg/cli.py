@@ -48,11 +48,44 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(line.strip() for line in lines) or type(exc).__name__
 
 
+def version_line() -> str:
+    """``mvg X (core Y; python, numpy, torch versions)``: what a bug report needs, read from the
+    installed packages' metadata (torch is not imported)."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    import mvg
+    from mvg import _core
+
+    def installed(name: str) -> str:
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return "not installed"
+
+    return (
+        f"mvg {mvg.__version__} (core {_core.__version__}; python {platform.python_version()}, "
+        f"numpy {installed('numpy')}, torch {installed('torch')})"
+    )
+
+
+class _Version(argparse.Action):
+    """``--version``: computed when asked, so that building the parser stays cheap."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: object) -> None:
+        super().__init__(option_strings, dest, nargs=0, help="print the versions of mvg and its core, and exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: object, values: object, option: object = None) -> None:
+        print(version_line())
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser, with every subcommand's arguments."""
     parser = argparse.ArgumentParser(prog="mvg", description="Guided multi-view stereo.")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
     parser.add_argument("--debug", action="store_true", help="show the full traceback of errors")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module_name, help_text) in _SUBCOMMANDS.items():
         module = importlib.import_module(f"mvg.commands.{module_name}")

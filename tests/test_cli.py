@@ -232,3 +232,17 @@ def test_bad_input_is_one_clear_line(case, message, workspace, tmp_path, monkeyp
     assert len(lines) == 1, lines
     assert lines[0].startswith(f"mvg {argv[0]}: error: ")
     assert re.search(message, lines[0]), lines[0]
+
+
+def test_version_names_mvg_its_core_and_the_installed_dependencies(capsys):
+    from importlib.metadata import version
+
+    import mvg
+    from mvg import _core
+
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0
+    line = capsys.readouterr().out.strip()
+    assert line.startswith(f"mvg {mvg.__version__} (core {_core.__version__}; python ")
+    assert f"numpy {version('numpy')}" in line and f"torch {version('torch')}" in line
