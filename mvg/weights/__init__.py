@@ -72,7 +72,7 @@ def _keys_seen_by(module: ModuleType, keys: Any) -> set[str]:
 
     if getattr(module, "RAW_KEYS", False):
         return set(keys)
-    return set(strip_prefixes({key: None for key in keys}))  # type: ignore[misc]  # only the keys matter
+    return set(strip_prefixes(dict.fromkeys(keys)))
 
 
 def detect_formats(keys: Any) -> list[str]:

@@ -7,7 +7,7 @@ import re
 import zipfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 
@@ -79,7 +79,10 @@ def _state_dict_of(payload: Any, path: Path) -> dict[str, torch.Tensor]:
     return tensors
 
 
-def strip_prefixes(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+_Value = TypeVar("_Value")
+
+
+def strip_prefixes(state: Mapping[str, _Value]) -> dict[str, _Value]:
     """Remove a wrapper prefix (``module.`` etc.) that every key carries."""
     out = dict(state)
     changed = True
