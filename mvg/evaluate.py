@@ -243,13 +243,13 @@ def predict(
         ``(batch, outputs)`` with the batch as loaded (on the CPU) and ``outputs["depth"]``,
         ``outputs["confidence"]`` ``[B, H, W]`` float32 on the CPU.
     """
-    from tqdm import tqdm
+    from mvg.progress import track
 
     device = torch.device(device)
     model.eval()
     use_amp = amp and device.type == "cuda"
     with torch.inference_mode():
-        for batch in tqdm(loader, desc=desc, disable=None if progress else True, leave=False):
+        for batch in track(loader, desc=desc, unit="batch", enabled=progress):
             with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
                 outputs = model(to_device(batch, device))
             yield batch, {

@@ -255,10 +255,10 @@ def fuse_depth_maps(
     Returns:
         :class:`FusedCloud` (possibly empty).
     """
-    from tqdm import tqdm
+    from mvg.progress import track
 
     all_points, all_colors, all_ids = [], [], []
-    for ref_id in tqdm(list(pairs), desc="fuse", disable=None if progress else True, leave=False):
+    for ref_id in track(list(pairs), desc="fuse", unit="view", enabled=progress):
         if ref_id not in views:
             log.warning("view %d has no depth map; skipped", ref_id)
             continue

@@ -42,6 +42,7 @@ from mvg.data.io import SparsePoints, ViewPair, read_image, write_cam_file, writ
 from mvg.errors import DataError
 from mvg.extras import require
 from mvg.fsutil import atomic_write_bytes, atomic_write_text
+from mvg.progress import track
 
 if TYPE_CHECKING:  # pragma: no cover
     import pycolmap
@@ -483,7 +484,7 @@ def write_scene(
     depths, errors = model.observation_depths(), model.observation_reproj_errors()
     point_errors = point_reproj_errors(model, errors)
     num_hints = []
-    for view in tqdm(range(model.num_views), desc="writing views", unit="view", disable=None):
+    for view in track(range(model.num_views), desc="writing views", unit="view"):
         stem = f"{view:08d}"
         source = image_dir / model.names[view]
         image = read_image(source)
@@ -694,7 +695,7 @@ def reconstruct_images(image_dir: str | Path, work_dir: str | Path, options: Sfm
         extraction.num_threads = _num_threads(options)
         extraction.max_image_size = -1 if options.max_image_size is None else int(options.max_image_size)
         extraction.sift.max_num_features = int(options.max_num_features)
-        for name in tqdm(names, desc="features", unit="image", disable=None):
+        for name in track(names, desc="features", unit="image"):
             pycolmap.extract_features(
                 database_path,
                 image_dir,
