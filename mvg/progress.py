@@ -71,17 +71,24 @@ def track(
         if now - last >= every_s and (total is None or done < total):
             last = now
             log.info("%s: %s", desc, _status(done, total, unit, now - start))
-    log.info("%s: %d %s%s in %s", desc, done, unit, "" if done == 1 else "s", format_duration(clock() - start))
+    log.info("%s: %d %s in %s", desc, done, _counted(unit, done), format_duration(clock() - start))
+
+
+def _counted(unit: str, count: int) -> str:
+    """``unit`` for one, its plural otherwise (``view`` -> ``views``, ``batch`` -> ``batches``)."""
+    if count == 1:
+        return unit
+    return unit + ("es" if unit.endswith(("s", "x", "ch", "sh")) else "s")
 
 
 def _status(done: int, total: int | None, unit: str, elapsed: float) -> str:
     """``"3/13 views (23 %), 1 min 12 s, about 4 min 0 s left"`` (``"3 views, 1 min 12 s"``
     without a total)."""
     if not total:
-        return f"{done} {unit}{'' if done == 1 else 's'}, {format_duration(elapsed)}"
+        return f"{done} {_counted(unit, done)}, {format_duration(elapsed)}"
     left = elapsed / done * (total - done)
     return (
-        f"{done}/{total} {unit}{'' if total == 1 else 's'} ({100 * done / total:.0f} %), "
+        f"{done}/{total} {_counted(unit, total)} ({100 * done / total:.0f} %), "
         f"{format_duration(elapsed)}, about {format_duration(left)} left"
     )
 

@@ -42,4 +42,7 @@ def test_without_a_length_or_when_disabled(caplog: pytest.LogCaptureFixture) -> 
     with caplog.at_level(logging.INFO, logger="mvg.progress"):
         assert list(track(iter("ab"), desc="fuse", unit="view", clock=clock, terminal=False)) == ["a", "b"]
         assert list(track([1, 2], desc="quiet", enabled=False, terminal=False)) == [1, 2]
-    assert [r.getMessage() for r in caplog.records] == ["fuse: 1 view, 31 s", "fuse: 2 views in 32 s"]
+        assert list(track([1, 2, 3], desc="eval", unit="batch", clock=FakeClock([0.0] * 5), terminal=False)) == [1, 2, 3]
+    assert [r.getMessage() for r in caplog.records] == [
+        "fuse: 1 view, 31 s", "fuse: 2 views in 32 s", "eval: 3 batches in 0 s",
+    ]  # fmt: skip
