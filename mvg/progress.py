@@ -2,7 +2,7 @@
 
 A bar alone says nothing in a log file, a batch job or a pipe (tqdm turns itself off there),
 so :func:`track` writes a line every ``every_s`` seconds instead, with the count, the time so
-far and an estimate of the time left, and one line at the end.
+far and an estimate of the time left, and one line at the end of a loop that took 10 s or more.
 """
 
 from __future__ import annotations
@@ -16,6 +16,9 @@ from typing import TypeVar
 _Item = TypeVar("_Item")
 
 log = logging.getLogger("mvg.progress")
+
+#: A loop that ends sooner says nothing at its end (the output of a quick run stays short).
+_QUIET_BELOW_S = 10.0
 
 
 def format_duration(seconds: float) -> str:
@@ -71,7 +74,9 @@ def track(
         if now - last >= every_s and (total is None or done < total):
             last = now
             log.info("%s: %s", desc, _status(done, total, unit, now - start))
-    log.info("%s: %d %s in %s", desc, done, _counted(unit, done), format_duration(clock() - start))
+    elapsed = clock() - start
+    if elapsed >= _QUIET_BELOW_S:
+        log.info("%s: %d %s in %s", desc, done, _counted(unit, done), format_duration(elapsed))
 
 
 def _counted(unit: str, count: int) -> str:

@@ -42,7 +42,10 @@ def test_without_a_length_or_when_disabled(caplog: pytest.LogCaptureFixture) -> 
     with caplog.at_level(logging.INFO, logger="mvg.progress"):
         assert list(track(iter("ab"), desc="fuse", unit="view", clock=clock, terminal=False)) == ["a", "b"]
         assert list(track([1, 2], desc="quiet", enabled=False, terminal=False)) == [1, 2]
-        assert list(track([1, 2, 3], desc="eval", unit="batch", clock=FakeClock([0.0] * 5), terminal=False)) == [1, 2, 3]
+        batches = FakeClock([0.0, 1.0, 2.0, 3.0, 3.0, 0.0, 4.0, 8.0, 12.0, 12.0])
+        assert list(track([1, 2, 3], desc="quick", unit="batch", clock=batches, terminal=False)) == [1, 2, 3]
+        assert list(track([1, 2, 3], desc="eval", unit="batch", clock=batches, terminal=False)) == [1, 2, 3]
+    # The 3 s loop says nothing; the 12 s one says when it ends.
     assert [r.getMessage() for r in caplog.records] == [
-        "fuse: 1 view, 31 s", "fuse: 2 views in 32 s", "eval: 3 batches in 0 s",
+        "fuse: 1 view, 31 s", "fuse: 2 views in 32 s", "eval: 3 batches in 12 s",
     ]  # fmt: skip
