@@ -9,7 +9,7 @@ from typing import TypedDict, type_check_only
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["sample_hints", "aggregate_hints", "filter_hints", "bilateral_fill", "derive_seed", "__version__"]
+__all__ = ["sample_hints", "aggregate_hints", "filter_hints", "bilateral_fill", "points_to_hints", "derive_seed", "__version__"]
 
 __version__: str
 
@@ -74,3 +74,12 @@ def bilateral_fill(
     num_threads: int | None,
 ) -> npt.NDArray[np.float32]: ...  # [B, H, W]
 def derive_seed(seed: int, indices: list[int]) -> int: ...
+
+def points_to_hints(
+    points: npt.NDArray[np.float64],  # [B, N, 3] world coordinates
+    intrinsics: npt.NDArray[np.float64],  # [B, V, 3, 3]
+    cam_from_world: npt.NDArray[np.float64],  # [B, V, 4, 4]
+    height: int,
+    width: int,
+    num_threads: int | None,
+) -> npt.NDArray[np.float32]: ...  # [B, V, height, width]

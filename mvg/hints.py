@@ -39,6 +39,7 @@ __all__ = [
     "derive_seed",
     "filter_hints",
     "hints_density",
+    "points_to_hints",
     "reject_outlier_hints",
     "sample_hints",
 ]
@@ -593,6 +594,63 @@ def bilateral_fill(
                 "color_window": color_window, "guide_sigma": guide_sigma}  # fmt: skip
     out = _core.bilateral_fill(stack, pictures.reshape(b, 3, height, width), guides, settings, threads)
     return _like(np.ascontiguousarray(out.reshape(maps.shape)), hints)
+
+
+def points_to_hints(
+    points: Any,
+    intrinsics: Any,
+    cam_from_world: Any,
+    size: tuple[int, int],
+    *,
+    num_threads: int | None = None,
+) -> Any:
+    """Hint maps of world points (a LiDAR scan, a SLAM map, any sparse 3-D measurement) in
+    every camera of a sample (Rust core).
+
+    Point ``p`` lands in a camera at ``x = R p + t`` and becomes a hint of depth ``x_z`` (along
+    the optical axis, as depth maps are) at the pixel nearest to ``K x / x_z`` (pixel centres at
+    integer coordinates) when ``x_z > 0`` and that pixel is in the image. Where several points
+    land on one pixel the nearest is kept; points that are not finite are skipped (an organised
+    cloud's missing returns). A point hidden behind a surface stays when no nearer point lands
+    on its pixel: for points measured from known sensor poses, project them into those views and
+    use :func:`aggregate_hints` with ``filter="occlusion"``.
+
+    Args:
+        points: ``[N, 3]`` (or ``[B, N, 3]``, one cloud per sample) world coordinates.
+        intrinsics: ``[3, 3]``, ``[V, 3, 3]`` or ``[B, V, 3, 3]`` pixel intrinsics at ``size``.
+        cam_from_world: like ``intrinsics`` with ``4 x 4`` world-to-camera poses.
+        size: ``(height, width)`` of the maps.
+        num_threads: ``None`` (all cores) or an integer in [1, 1024].
+
+    Returns:
+        ``[H, W]``, ``[V, H, W]`` or ``[B, V, H, W]`` float32 (0 = no hint), following the
+        cameras' shape; a torch tensor on ``points``' device for torch input.
+    """
+    threads = _check_threads(num_threads)
+    if not (isinstance(size, (tuple, list)) and len(size) == 2):
+        raise ValueError(f"size: expected (height, width), got {size!r}")
+    height = _check_count("size", size[0], "(height, width) of positive integers")
+    width = _check_count("size", size[1], "(height, width) of positive integers")
+    cloud = _to_numpy(points, "points", np.float64)
+    if cloud.ndim not in (2, 3) or cloud.shape[-1] != 3:
+        raise ValueError(f"points: expected [N, 3] or [B, N, 3] world coordinates, got shape {_shape_str(cloud.shape)}")
+    batched = cloud.ndim == 3
+    k = _to_numpy(intrinsics, "intrinsics", np.float64)
+    lead = k.shape[:-2]  # (), (V,) or (B, V)
+    fits = k.ndim == 4 and lead[0] == cloud.shape[0] if batched else k.ndim in (2, 3)
+    if not fits or k.shape[-2:] != (3, 3):
+        want = f"[{cloud.shape[0]}, V, 3, 3] for [B, N, 3] points" if batched else "[3, 3] or [V, 3, 3] for [N, 3] points"
+        raise ValueError(f"intrinsics: expected pixel intrinsics {want}, got shape {_shape_str(k.shape)}")
+    poses = _to_numpy(cam_from_world, "cam_from_world", np.float64)
+    if poses.shape != (*lead, 4, 4):
+        raise ValueError(
+            f"cam_from_world: expected world-to-camera poses of shape {_shape_str((*lead, 4, 4))}, got {_shape_str(poses.shape)}"
+        )
+    samples, views = (cloud.shape[0] if batched else 1), (lead[-1] if lead else 1)
+    out = _core.points_to_hints(
+        cloud.reshape(samples, -1, 3), k.reshape(samples, views, 3, 3), poses.reshape(samples, views, 4, 4), height, width, threads
+    )
+    return _like(out.reshape(*lead, height, width), points)
 
 
 def hints_density(hints: Any) -> Any:

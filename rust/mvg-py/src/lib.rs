@@ -9,8 +9,9 @@ use std::sync::{Arc, Mutex};
 
 use mvg_core::{
     aggregate_hints as core_aggregate, bilateral_fill as core_fill, filter_hints as core_filter,
-    sample_hints as core_sample, AggregateParams, CameraSlices, Dims, Exec, FillInput, FillParams,
-    FilterParams, HintError, MapInput, Mode, Output, Pattern, SampleParams, SurfaceParams,
+    points_to_hints as core_points, sample_hints as core_sample, AggregateParams, CameraSlices,
+    Dims, Exec, FillInput, FillParams, FilterParams, HintError, MapInput, Mode, Output, Pattern,
+    SampleParams, SurfaceParams,
 };
 use numpy::ndarray::{ArrayD, IxDyn};
 use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
@@ -423,12 +424,55 @@ fn derive_seed(seed: u64, indices: Vec<u64>) -> u64 {
     mvg_core::derive_seed(seed, &indices)
 }
 
+/// `points` `[B, N, 3]` float64 (world), `intrinsics` `[B, V, 3, 3]` and `cam_from_world`
+/// `[B, V, 4, 4]` float64 -> hint maps `[B, V, height, width]` float32.
+#[pyfunction]
+#[pyo3(signature = (points, intrinsics, cam_from_world, height, width, num_threads))]
+#[allow(clippy::too_many_arguments)]
+fn points_to_hints<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArrayDyn<'py, f64>,
+    intrinsics: PyReadonlyArrayDyn<'py, f64>,
+    cam_from_world: PyReadonlyArrayDyn<'py, f64>,
+    height: usize,
+    width: usize,
+    num_threads: Option<usize>,
+) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+    let (points, pshape) = view("points", &points, 3)?;
+    let (intrinsics, kshape) = view("intrinsics", &intrinsics, 4)?;
+    let (cam_from_world, _) = view("cam_from_world", &cam_from_world, 4)?;
+    let dims = Dims {
+        batch: pshape[0],
+        views: kshape[1],
+        height,
+        width,
+    };
+    let out = run(py, num_threads, |exec| {
+        dims.validate("out")?; // before the output is allocated
+        let mut out = vec![0.0f32; dims.stack_len()?];
+        core_points(
+            points,
+            pshape[1],
+            dims,
+            CameraSlices {
+                intrinsics,
+                cam_from_world,
+            },
+            exec,
+            &mut out,
+        )?;
+        Ok(out)
+    })?;
+    to_numpy(py, out, &[dims.batch, dims.views, height, width])
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(sample_hints, m)?)?;
     m.add_function(wrap_pyfunction!(aggregate_hints, m)?)?;
     m.add_function(wrap_pyfunction!(filter_hints, m)?)?;
     m.add_function(wrap_pyfunction!(bilateral_fill, m)?)?;
+    m.add_function(wrap_pyfunction!(points_to_hints, m)?)?;
     m.add_function(wrap_pyfunction!(derive_seed, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
