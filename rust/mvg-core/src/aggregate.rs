@@ -45,6 +45,13 @@ pub struct CameraSlices<'a> {
     pub cam_from_world: &'a [f64],
 }
 
+impl CameraSlices<'_> {
+    /// The validated cameras of a `[batch, views]` stack, sample-major.
+    pub fn cameras(&self, batch: usize, views: usize) -> Result<Vec<Camera>, HintError> {
+        cameras_from_slices(self.intrinsics, self.cam_from_world, batch, views)
+    }
+}
+
 /// Output buffers: `depth` `[batch, height, width]` and optionally `source` (same size, `-1`
 /// none, `0` reference, `v` source view).
 pub struct Output<'a> {
@@ -277,12 +284,7 @@ pub fn aggregate_hints(
     if let Some(f) = &params.filter {
         f.validate()?;
     }
-    let cams = cameras_from_slices(
-        cameras.intrinsics,
-        cameras.cam_from_world,
-        dims.batch,
-        dims.views,
-    )?;
+    let cams = cameras.cameras(dims.batch, dims.views)?;
     let per_sample = |scratch: &mut Scratch,
                       b: usize,
                       depth: &mut [f32],

@@ -11,7 +11,7 @@
 //! project them into those views and aggregate with the occlusion filter instead.
 
 use crate::aggregate::CameraSlices;
-use crate::camera::{cameras_from_slices, round_pixel_parts, Camera};
+use crate::camera::{round_pixel_parts, Camera};
 use crate::dims::{for_each_chunk, Dims, Exec};
 use crate::error::{check_len, HintError};
 
@@ -37,12 +37,7 @@ pub fn points_to_hints(
     })?;
     check_len("points", points, expected)?;
     check_len("out", out, dims.stack_len()?)?;
-    let cams = cameras_from_slices(
-        cameras.intrinsics,
-        cameras.cam_from_world,
-        dims.batch,
-        dims.views,
-    )?;
+    let cams = cameras.cameras(dims.batch, dims.views)?;
     for_each_chunk(exec, out, dims.pixels(), |map, depth| {
         let sample = map / dims.views;
         let cloud = &points[sample * per_sample..(sample + 1) * per_sample];
