@@ -93,6 +93,7 @@ def test_shapes_kinds_and_errors() -> None:
         ((points, k, e[:3], (6, 8)), r"cam_from_world: expected world-to-camera poses of shape \[4, 4\], got \[3, 4\]"),
         ((points, k, e, (0, 8)), "size: expected"),
         ((points, k, e, 8), r"size: expected \(height, width\)"),
+        ((points, k, e, (10**6, 10**6)), "size: image of 1000000 x 1000000 pixels is too large"),
         ((points, np.where(k > 5, np.inf, k), e, (6, 8)), "intrinsics .*NaN or inf"),
         ((points, k, e * 2, (6, 8)), "cam_from_world .*rigid"),
     ):  # fmt: skip

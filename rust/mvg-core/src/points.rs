@@ -26,7 +26,7 @@ pub fn points_to_hints(
     exec: Exec,
     out: &mut [f32],
 ) -> Result<(), HintError> {
-    dims.validate("out")?;
+    dims.validate("size")?;
     let per_sample = count.checked_mul(3).ok_or(HintError::Size {
         arg: "points",
         problem: "the array is too large".into(),

@@ -448,7 +448,7 @@ fn points_to_hints<'py>(
         width,
     };
     let out = run(py, num_threads, |exec| {
-        dims.validate("out")?; // before the output is allocated
+        dims.validate("size")?; // before the output is allocated
         let mut out = vec![0.0f32; dims.stack_len()?];
         core_points(
             points,
