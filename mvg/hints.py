@@ -638,7 +638,7 @@ def points_to_hints(
     k = _to_numpy(intrinsics, "intrinsics", np.float64)
     lead = k.shape[:-2]  # (), (V,) or (B, V)
     fits = k.ndim == 4 and lead[0] == cloud.shape[0] if batched else k.ndim in (2, 3)
-    if not fits or k.shape[-2:] != (3, 3):
+    if not fits or k.shape[-2:] != (3, 3) or 0 in lead[-1:]:
         want = f"[{cloud.shape[0]}, V, 3, 3] for [B, N, 3] points" if batched else "[3, 3] or [V, 3, 3] for [N, 3] points"
         raise ValueError(f"intrinsics: expected pixel intrinsics {want}, got shape {_shape_str(k.shape)}")
     poses = _to_numpy(cam_from_world, "cam_from_world", np.float64)

@@ -90,6 +90,7 @@ def test_shapes_kinds_and_errors() -> None:
     for args, words in (
         ((points[:, :2], k, e, (6, 8)), r"points: expected \[N, 3\] or \[B, N, 3\]"),
         ((points, k[None, None], e[None, None], (6, 8)), r"intrinsics: expected pixel intrinsics \[3, 3\] or \[V, 3, 3\]"),
+        ((points, np.zeros((0, 3, 3)), np.zeros((0, 4, 4)), (6, 8)), r"intrinsics: expected .* got shape \[0, 3, 3\]"),
         ((points, k, e[:3], (6, 8)), r"cam_from_world: expected world-to-camera poses of shape \[4, 4\], got \[3, 4\]"),
         ((points, k, e, (0, 8)), "size: expected"),
         ((points, k, e, 8), r"size: expected \(height, width\)"),
