@@ -1,5 +1,6 @@
-"""Sparse depth hints: sampling, multi-view aggregation, occlusion filtering, and their
-image-guided fill into dense depth (:func:`bilateral_fill`).
+"""Sparse depth hints: sampling, multi-view aggregation, occlusion filtering, their
+image-guided fill into dense depth (:func:`bilateral_fill`), and the hint maps of world points
+(:func:`points_to_hints`).
 
 The work is done by the Rust core (``mvg._core``); this module is its only importer. It
 accepts numpy arrays and torch tensors, with or without a leading batch dimension, converts
