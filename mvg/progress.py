@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sized
 from typing import TypeVar
 
 _Item = TypeVar("_Item")
@@ -55,8 +55,8 @@ def track(
         clock, terminal: for tests: the time source, and whether stderr is a terminal (None:
             ask it).
     """
-    if total is None and hasattr(items, "__len__"):
-        total = len(items)  # type: ignore[arg-type]  # checked just above
+    if total is None and isinstance(items, Sized):
+        total = len(items)
     if not enabled:
         yield from items
         return

@@ -489,7 +489,7 @@ def write_sparse_points(
     if not np.all(np.isfinite(arrays["reproj_error"]) & (arrays["reproj_error"] >= 0)):
         raise ValueError("reproj_error: expected finite values >= 0")
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, uv=arrays["uv"], depth=arrays["depth"], track_length=arrays["track_length"], reproj_error=arrays["reproj_error"])
+    np.savez_compressed(buffer, **arrays)  # type: ignore[arg-type]  # the stub reads ** as allow_pickle too
     atomic_write_bytes(path, buffer.getvalue())
 
 

@@ -27,15 +27,9 @@ pub fn points_to_hints(
     out: &mut [f32],
 ) -> Result<(), HintError> {
     dims.validate("size")?;
-    let per_sample = count.checked_mul(3).ok_or(HintError::Size {
-        arg: "points",
-        problem: "the array is too large".into(),
-    })?;
-    let expected = dims.batch.checked_mul(per_sample).ok_or(HintError::Size {
-        arg: "points",
-        problem: "the array is too large".into(),
-    })?;
-    check_len("points", points, expected)?;
+    let per_sample = count.saturating_mul(3);
+    // A saturated count cannot match any slice's length, so check_len refuses it.
+    check_len("points", points, dims.batch.saturating_mul(per_sample))?;
     check_len("out", out, dims.stack_len()?)?;
     let cams = cameras.cameras(dims.batch, dims.views)?;
     for_each_chunk(exec, out, dims.pixels(), |map, depth| {
