@@ -216,6 +216,7 @@ RESULT_PAGES: dict[str, str] = {
     "Table 6: hint density, noise and outliers at test time (synthetic test scenes)": "table6.md",
     "Error against hint density: interpolation, prior and networks": "density.md",
     "Upstream weights: PatchmatchNet from DTU, fine-tuned with guidance": "pretrained.md",
+    "Every pixel at native size: the in-memory estimator on the HoloLens test keyframes": "density.md",
 }
 
 

@@ -21,7 +21,9 @@ def test_the_readme_example_runs_and_aggregates_every_view() -> None:
     blocks = _python_blocks()
     assert blocks, "README.md has no python example"
     scene = generate_scene(3, num_views=4, height=48, width=64)
-    names = {"depth": scene.depths, "intrinsics": scene.intrinsics, "cam_from_world": scene.cam_from_world}
+    names = {
+        "depth": scene.depths, "images": scene.images, "intrinsics": scene.intrinsics, "cam_from_world": scene.cam_from_world,
+    }  # fmt: skip
     for code in blocks:
         exec(compile(code, str(README), "exec"), names)  # noqa: S102 - the README's own code
     hints, ref_hints = names["hints"], names["ref_hints"]
@@ -32,3 +34,10 @@ def test_the_readme_example_runs_and_aggregates_every_view() -> None:
     own = hints[0] > 0
     np.testing.assert_array_equal(ref_hints[own], hints[0][own])
     assert (ref_hints > 0).sum() > 2 * own.sum()
+    # The estimator's depth is on view 0's grid, and the network was given the aggregated hints.
+    depth, confidence = names["depth"], names["confidence"]
+    assert depth.shape == confidence.shape == scene.depths.shape[1:]
+    gt = scene.depths[0]
+    valid = gt > 0
+    assert np.median(np.abs(depth[valid] - gt[valid]) / gt[valid]) < 0.05
+    assert (names["result"].hints > 0).sum() > own.sum()

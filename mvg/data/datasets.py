@@ -25,7 +25,10 @@ import numpy as np
 from torch.utils.data import Dataset
 
 from mvg.data import io
-from mvg.data.sample import HINT_AUGMENT_STREAM, JITTER_STREAM, SOURCE_SAMPLING_STREAM, HintAugment, HintOptions, RawView, build_sample
+from mvg.data.sample import (
+    HINT_AUGMENT_STREAM, JITTER_STREAM, NUM_DEPTHS, RANGE_MARGIN, RANGE_PERCENTILES, SOURCE_SAMPLING_STREAM, HintAugment,
+    HintOptions, RawView, build_sample, depth_range_from,
+)  # fmt: skip
 from mvg.data.scenes import DTUTrainScan, MVSNetScene, discover, load_dtu_train
 from mvg.errors import DataError
 
@@ -221,7 +224,7 @@ class MVSDataset(_ViewDataset):
         height: int | None = None,
         width: int | None = None,
         stride: int = 32,
-        num_depths: int = 128,
+        num_depths: int = NUM_DEPTHS,
         depth_range: tuple[float, float] | None = None,
         hint_pattern: str = "uniform",
         hint_noise: float = 0.0,
@@ -388,15 +391,15 @@ class RGBDSequenceDataset(_ViewDataset):
         intrinsics_file: str | Path | None = None,
         min_baseline: float = 0.0,
         max_view_angle_deg: float = 45.0,
-        depth_percentiles: tuple[float, float] = (1.0, 99.0),
-        depth_margin: float = 0.1,
+        depth_percentiles: tuple[float, float] = RANGE_PERCENTILES,
+        depth_margin: float = RANGE_MARGIN,
         guidance: str = "none",
         density: float = 0.03,
         num_views: int = 5,
         height: int | None = None,
         width: int | None = None,
         stride: int = 32,
-        num_depths: int = 128,
+        num_depths: int = NUM_DEPTHS,
         depth_range: tuple[float, float] | None = None,
         hint_pattern: str = "uniform",
         hint_noise: float = 0.0,
@@ -542,13 +545,9 @@ class RGBDSequenceDataset(_ViewDataset):
 
     def _depth_range(self, views: list[RawView]) -> tuple[float, float]:
         for view in views:
-            if view.depth is None:
-                continue
-            valid = view.depth[view.depth > 0]
-            if valid.size:
-                lo, hi = np.percentile(valid, self.depth_percentiles)
-                lo, hi = float(lo) * (1 - self.depth_margin), float(hi) * (1 + self.depth_margin)
-                return (lo, hi) if hi > lo else (lo, lo * 1.01 + 1e-6)
+            found = None if view.depth is None else depth_range_from(view.depth, self.depth_percentiles, self.depth_margin)
+            if found is not None:
+                return found
         raise DataError(self.depth_paths[views[0].view_id], "no valid depth in the sample's views to set the depth range (pass depth_range=)")
 
     def __getitem__(self, index: int) -> dict[str, Any]:

@@ -263,6 +263,29 @@ def make_hints(
     return np.ascontiguousarray(aggregated[None], dtype=np.float32)
 
 
+#: Depth hypotheses per sample where a dataset is not told otherwise (what ``mvg eval`` uses).
+NUM_DEPTHS = 128
+#: Percentiles of the valid depths, and the relative margin around them, that set a sample's
+#: depth range where no camera file gives one (:func:`depth_range_from`).
+RANGE_PERCENTILES = (1.0, 99.0)
+RANGE_MARGIN = 0.1
+
+
+def depth_range_from(
+    depths: np.ndarray, percentiles: tuple[float, float] = RANGE_PERCENTILES, margin: float = RANGE_MARGIN
+) -> tuple[float, float] | None:
+    """``(min, max)``: the ``percentiles`` of the finite positive values of ``depths`` (any shape),
+    widened by the relative ``margin``; None when there are none. A range of one value is
+    widened to ``(d, 1.01 d + 1e-6)``."""
+    values = np.asarray(depths, dtype=np.float64)
+    valid = values[np.isfinite(values) & (values > 0)]
+    if not valid.size:
+        return None
+    lo, hi = np.percentile(valid, percentiles)
+    lo, hi = float(lo) * (1 - margin), float(hi) * (1 + margin)
+    return (lo, hi) if hi > lo else (lo, lo * 1.01 + 1e-6)
+
+
 def depth_hypotheses(depth_min: float, depth_max: float, num_depths: int) -> torch.Tensor:
     """``[D]`` float32 planes ``depth_min + i (depth_max - depth_min) / D`` (``depth_max`` excluded)."""
     from mvg.models.common import uniform_hypotheses
@@ -335,9 +358,13 @@ __all__ = [
     "HintAugment",
     "HINT_SOURCES",
     "HintOptions",
+    "NUM_DEPTHS",
+    "RANGE_MARGIN",
+    "RANGE_PERCENTILES",
     "RawView",
     "build_sample",
     "check_same_size",
     "depth_hypotheses",
+    "depth_range_from",
     "make_hints",
 ]

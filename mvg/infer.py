@@ -1,0 +1,292 @@
+"""Depth from arrays in memory: a trained network (or a no-network baseline) on posed images and
+the sparse depth measured in them, without writing a scene folder.
+
+::
+
+    from mvg.infer import DepthEstimator
+
+    estimator = DepthEstimator.from_checkpoint()        # the recommended model shipped with mvg
+    result = estimator(images, intrinsics, cam_from_world, sparse_depth)
+    result.depth, result.confidence                     # [H, W], view 0's pixel grid
+
+``images [V,H,W,3]`` (uint8, or float in [0, 1]; RGB), ``intrinsics [V,3,3]``, ``cam_from_world
+[V,4,4]`` and ``sparse_depth [V,H,W]`` (or ``[H,W]``: the reference's alone; 0, negative or not
+finite = no measurement), numpy or torch; view 0 is the reference, the others its sources. Depth
+is along each camera's optical axis, in the units of the poses' translations.
+
+The hints are made as ``mvg eval`` makes them for the checkpoint's hint mode (:mod:`mvg.hints`):
+``"g"`` the reference's own sparse depth, ``"mvg"`` every view's aggregated into the reference,
+``"fmvg"`` the same through the occlusion filter. Without ``depth_range`` the hypotheses span the
+1st to 99th percentile of those hints (every view's, aggregated), widened by 10 %, as the RGB-D
+datasets do with their depth maps. Images of any size are padded on the right and bottom (edge
+pixels repeated, no hints) to a multiple of :data:`PAD_MULTIPLE`, which leaves the intrinsics
+unchanged, and the outputs are cropped back: they cover every input pixel. Each call restarts the
+network's random draws from its seed (:func:`restart_random_draws`), so equal inputs give equal
+depth.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+log = logging.getLogger(__name__)
+
+#: Image sides are padded to a multiple of this (what every mvg network accepts; the datasets'
+#: default stride).
+PAD_MULTIPLE = 32
+
+
+@dataclass(frozen=True)
+class DepthPrediction:
+    """What :class:`DepthEstimator` returns, on the reference view's ``H x W`` grid, as numpy
+    arrays, or torch tensors on the images' device when the images were a tensor.
+
+    Attributes:
+        depth: ``[H,W]`` float32 depth along the reference camera's axis.
+        confidence: ``[H,W]`` float32 in [0, 1] (the network's; 1 for a baseline).
+        hints: ``[H,W]`` float32, the hints the network was given (0 = none).
+        depth_range: the ``(min, max)`` of the depth hypotheses.
+    """
+
+    depth: Any
+    confidence: Any
+    hints: Any
+    depth_range: tuple[float, float]
+
+
+def _as_numpy(x: Any, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    try:
+        arr = np.asarray(x)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name}: expected an array or tensor, got {type(x).__name__}") from exc
+    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"{name}: expected a real floating-point or integer array, got dtype {arr.dtype}")
+    return arr
+
+
+def _images(images: Any) -> np.ndarray:
+    """``images [V,H,W,3]`` as float32 in [0, 1]."""
+    arr = _as_numpy(images, "images")
+    if arr.ndim != 4 or arr.shape[-1] != 3:
+        raise ValueError(f"images: expected [V, H, W, 3] RGB images, got shape {list(arr.shape)}")
+    if arr.shape[0] < 2:
+        raise ValueError(f"images: expected at least 2 views (the reference and a source), got {arr.shape[0]}")
+    if arr.dtype == np.uint8:
+        return arr.astype(np.float32) / 255.0
+    if np.issubdtype(arr.dtype, np.integer):
+        raise TypeError(f"images: expected uint8 or floating-point images, got dtype {arr.dtype}")
+    out = arr.astype(np.float32)
+    if not np.isfinite(out).all():
+        raise ValueError("images: expected finite values, found NaN or inf")
+    if out.min() < 0.0 or out.max() > 1.0:
+        raise ValueError(
+            f"images: floating-point images must lie in [0, 1], got values in [{out.min():g}, {out.max():g}] "
+            "(pass uint8 images, or divide by 255)"
+        )
+    return out
+
+
+def _cameras(x: Any, name: str, views: int, size: int) -> np.ndarray:
+    arr = _as_numpy(x, name).astype(np.float64)
+    if arr.shape != (views, size, size):
+        raise ValueError(f"{name}: expected shape [{views}, {size}, {size}] (one per image), got {list(arr.shape)}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: expected finite values, found NaN or inf")
+    return arr
+
+
+def _sparse_depth(x: Any, views: int, height: int, width: int) -> np.ndarray:
+    """``sparse_depth`` as float32 ``[V,H,W]`` with every non-measurement 0."""
+    arr = _as_numpy(x, "sparse_depth").astype(np.float32)
+    if arr.shape == (height, width):
+        arr = np.concatenate([arr[None], np.zeros((views - 1, height, width), np.float32)])
+    if arr.shape != (views, height, width):
+        raise ValueError(
+            f"sparse_depth: expected shape [{views}, {height}, {width}] (one map per image) or [{height}, {width}] "
+            f"(the reference's), got {list(arr.shape)}"
+        )
+    return np.where(np.isfinite(arr) & (arr > 0), arr, np.float32(0))
+
+
+def _check_range(depth_range: Any) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in depth_range)
+    except (TypeError, ValueError):
+        raise ValueError(f"depth_range: expected (min, max), got {depth_range!r}") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
+        raise ValueError(f"depth_range: expected (min, max) with 0 < min < max, got ({lo:g}, {hi:g})")
+    return lo, hi
+
+
+def _padded(x: torch.Tensor, height: int, width: int, mode: str) -> torch.Tensor:
+    """``x [..,h,w]`` padded on the right and bottom to ``height x width``."""
+    pad = (0, width - x.shape[-1], 0, height - x.shape[-2])
+    if not any(pad):
+        return x
+    if mode == "replicate":  # torch pads the last two dims of a 4-D input
+        return F.pad(x, pad, mode="replicate")
+    return F.pad(x, pad)
+
+
+def restart_random_draws(model: torch.nn.Module) -> None:
+    """Restart, from its seed, the generator of every submodule of ``model`` that draws random
+    samples at inference (PatchmatchNet's ``eval_init="random"``, as upstream): the depth of a
+    call then depends on its input alone, not on the calls before it."""
+    for module in model.modules():
+        reseed = getattr(module, "reseed", None)
+        if callable(reseed):
+            reseed()
+
+
+def _round_up(n: int, multiple: int) -> int:
+    return -(-n // multiple) * multiple
+
+
+class DepthEstimator:
+    """A network (an :class:`mvg.models.MVSModel`, or a :class:`mvg.baselines.HintBaseline`) with
+    the hint mode it was trained for, called on one reference view and its sources at a time.
+
+    Args:
+        model: the network, in eval mode on ``device`` (moved there).
+        guidance: hint mode, one of ``"none"``, ``"g"``, ``"mvg"``, ``"fmvg"``.
+        device: where the network runs (None: CUDA if available, else the CPU).
+        num_depths: depth hypotheses ``D`` (``mvg eval``'s default).
+        amp: float16 autocast on CUDA.
+        num_threads: threads of the hint core (None: its default).
+    """
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        *,
+        guidance: str,
+        device: str | torch.device | None = None,
+        num_depths: int | None = None,
+        amp: bool = False,
+        num_threads: int | None = None,
+    ) -> None:
+        from mvg.data.sample import GUIDANCE_MODES, NUM_DEPTHS
+        from mvg.train import resolve_device
+
+        if guidance not in GUIDANCE_MODES:
+            raise ValueError(f"guidance: expected one of {GUIDANCE_MODES}, got {guidance!r}")
+        if getattr(model, "guided", False) != (guidance != "none"):
+            kind = "a guided" if getattr(model, "guided", False) else "an unguided"
+            raise ValueError(f"guidance: {kind} network needs {'a hint mode' if kind == 'a guided' else 'none'}, got {guidance!r}")
+        num_depths = NUM_DEPTHS if num_depths is None else num_depths
+        if isinstance(num_depths, bool) or not isinstance(num_depths, int) or num_depths < 1:
+            raise ValueError(f"num_depths: expected an integer >= 1, got {num_depths!r}")
+        self.device = resolve_device("auto" if device is None else str(device))
+        self.model = model.to(self.device).eval()
+        self.guidance = guidance
+        self.num_depths = num_depths
+        self.amp = bool(amp)
+        self.num_threads = num_threads
+
+    @classmethod
+    def from_checkpoint(
+        cls, path: str | Path | None = None, *, device: str | torch.device | None = None, **options: Any
+    ) -> "DepthEstimator":
+        """The network of an mvg checkpoint (None: the recommended model shipped with mvg), with
+        the hint mode it was trained with (as ``mvg eval`` takes it). ``options``: those of the
+        class (``num_depths``, ``amp``, ``num_threads``)."""
+        from mvg.checkpoint import load_model
+        from mvg.commands.reconstruct import DEMO_CHECKPOINTS, packaged_checkpoint
+        from mvg.evaluate import data_config_for_checkpoint
+
+        if path is None:
+            path = packaged_checkpoint(DEMO_CHECKPOINTS["fmvg"], option="path")
+        model, checkpoint = load_model(path, "cpu")
+        guidance = data_config_for_checkpoint(checkpoint, "").guidance
+        return cls(model, guidance=guidance, device=device, **options)
+
+    @classmethod
+    def from_baseline(
+        cls, name: str, *, guidance: str = "fmvg", device: str | torch.device | None = None, **options: Any
+    ) -> "DepthEstimator":
+        """A no-network baseline of :mod:`mvg.baselines` (``"interpolation"``, ``"prior"``,
+        ``"bilateral"``) filling the hints of ``guidance`` (a hint mode other than ``"none"``)."""
+        from mvg.baselines import build_baseline
+
+        if guidance == "none":
+            raise ValueError("guidance: a baseline fills the hints, so it needs a hint mode ('g', 'mvg' or 'fmvg'), got 'none'")
+        return cls(build_baseline(name), guidance=guidance, device=device, **options)
+
+    def _hints(self, sparse: np.ndarray, intrinsics: np.ndarray, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(hints the network sees, aggregated hints of every view)``, both ``[H,W]`` float32."""
+        from mvg.hints import aggregate_hints
+
+        mode = self.guidance
+        aggregated = aggregate_hints(
+            sparse, intrinsics, cam_from_world, filter="occlusion" if mode == "fmvg" else None, num_threads=self.num_threads
+        )
+        if mode == "none":
+            return np.zeros_like(sparse[0]), aggregated
+        return (sparse[0] if mode == "g" else aggregated), aggregated
+
+    def __call__(
+        self,
+        images: Any,
+        intrinsics: Any,
+        cam_from_world: Any,
+        sparse_depth: Any = None,
+        *,
+        depth_range: tuple[float, float] | None = None,
+    ) -> DepthPrediction:
+        """Depth of view 0 from ``images [V,H,W,3]``, ``intrinsics [V,3,3]``, ``cam_from_world
+        [V,4,4]`` and ``sparse_depth [V,H,W]`` or ``[H,W]`` (see the module docs); ``depth_range``
+        ``(min, max)`` or None (from the hints; then ``sparse_depth`` must hold some)."""
+        from mvg.data.sample import depth_hypotheses, depth_range_from
+        from mvg.evaluate import predict
+
+        rgb = _images(images)
+        views, height, width = rgb.shape[:3]
+        k = _cameras(intrinsics, "intrinsics", views, 3)
+        pose = _cameras(cam_from_world, "cam_from_world", views, 4)
+        hints = np.zeros((height, width), np.float32)
+        found = None
+        sparse = None if sparse_depth is None else _sparse_depth(sparse_depth, views, height, width)
+        if sparse is not None and (self.guidance != "none" or depth_range is None):
+            hints, aggregated = self._hints(sparse, k, pose)
+            found = depth_range_from(aggregated)
+        if depth_range is not None:
+            lo, hi = _check_range(depth_range)
+        elif found is not None:
+            lo, hi = found
+        else:
+            why = "no sparse_depth was given" if sparse_depth is None else "sparse_depth holds no measurement in the reference view's field of view"
+            raise ValueError(f"depth_range: needed to place the depth hypotheses, since {why} (pass depth_range=(min, max))")
+        if self.guidance != "none" and not hints.any():
+            log.info("no hint reaches the reference view: the network runs without hints")
+        pad_h, pad_w = _round_up(height, PAD_MULTIPLE), _round_up(width, PAD_MULTIPLE)
+        batch = {
+            "images": _padded(torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2))), pad_h, pad_w, "replicate")[None],
+            "intrinsics": torch.from_numpy(k.astype(np.float32))[None],
+            "cam_from_world": torch.from_numpy(pose.astype(np.float32))[None],
+            "depth_values": depth_hypotheses(lo, hi, self.num_depths)[None],
+            "depth_min": torch.tensor([lo], dtype=torch.float32),
+            "depth_max": torch.tensor([hi], dtype=torch.float32),
+            "hints": _padded(torch.from_numpy(np.ascontiguousarray(hints)), pad_h, pad_w, "constant")[None, None],
+        }
+        restart_random_draws(self.model)
+        _, outputs = next(predict(self.model, [batch], device=self.device, amp=self.amp, progress=False))
+        out = {name: outputs[name][0, :height, :width].contiguous() for name in ("depth", "confidence")}
+        out["hints"] = torch.from_numpy(np.ascontiguousarray(hints))
+        kind: dict[str, Any] = (
+            {name: value.to(images.device) for name, value in out.items()}
+            if isinstance(images, torch.Tensor)
+            else {name: value.numpy() for name, value in out.items()}
+        )
+        return DepthPrediction(kind["depth"], kind["confidence"], kind["hints"], (lo, hi))
+
+
+__all__ = ["PAD_MULTIPLE", "DepthEstimator", "DepthPrediction", "restart_random_draws"]

@@ -1,0 +1,190 @@
+"""mvg.infer.DepthEstimator: depth from arrays in memory, checked against the dataset pipeline of
+``mvg eval`` on the same scene, known answers of the interpolation baseline, and bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mvg.data.sample import depth_range_from
+from mvg.data.synth import generate_scene, write_scene
+from mvg.infer import DepthEstimator
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return generate_scene(4, num_views=4, height=64, width=96)
+
+
+@pytest.fixture(scope="module")
+def recommended():
+    return DepthEstimator.from_checkpoint(device="cpu")
+
+
+def _err(depth: np.ndarray, gt: np.ndarray, threshold: float = 0.02) -> float:
+    valid = gt > 0
+    return float((np.abs(depth[valid] - gt[valid]) > threshold * gt[valid]).mean())
+
+
+def test_depth_range_from_takes_percentiles_and_widens_them() -> None:
+    depths = np.concatenate([np.arange(1.0, 101.0), [0.0, -3.0, np.nan, np.inf]])
+    found = depth_range_from(depths)
+    assert found is not None
+    lo, hi = found
+    assert lo == pytest.approx(1.99 * 0.9) and hi == pytest.approx(99.01 * 1.1)
+    assert depth_range_from(np.zeros(5)) is None
+    assert depth_range_from(np.full(3, 2.0)) == (pytest.approx(1.8), pytest.approx(2.2))
+    assert depth_range_from(np.full(3, 2.0), margin=0.0) == (2.0, pytest.approx(2.02 + 1e-6))
+
+
+def test_equals_the_dataset_pipeline_of_mvg_eval(scene, recommended, tmp_path: Path) -> None:
+    """With density 1 the dataset's hints are every view's depth, so the estimator given the same
+    depth maps, cameras and range must see the same batch and return the same depth, to the bit."""
+    from torch.utils.data import default_collate
+
+    from mvg.data import MVSDataset
+    from mvg.data.io import read_cam_file
+    from mvg.evaluate import predict
+    from mvg.infer import restart_random_draws
+
+    root = write_scene(scene, tmp_path / "scene")
+    dataset = MVSDataset(root, guidance="fmvg", density=1.0, num_views=4)
+    sample = dataset[0]
+    ids = sample["view_ids"].tolist()
+    cams = [read_cam_file(root / "cams" / f"{i:08d}_cam.txt") for i in ids]
+    restart_random_draws(recommended.model)  # as a freshly loaded network
+    _, expected = next(predict(recommended.model, [default_collate([sample])], progress=False))
+
+    result = recommended(
+        scene.images[ids],
+        np.stack([c.intrinsics for c in cams]),
+        np.stack([c.cam_from_world for c in cams]),
+        scene.depths[ids],
+        depth_range=(float(sample["depth_min"]), float(sample["depth_max"])),
+    )
+    np.testing.assert_array_equal(result.hints, sample["hints"][0].numpy())
+    np.testing.assert_array_equal(result.depth, expected["depth"][0].numpy())
+    np.testing.assert_array_equal(result.confidence, expected["confidence"][0].numpy())
+
+
+def test_guidance_helps_and_the_range_comes_from_the_hints(scene, recommended) -> None:
+    from mvg.hints import aggregate_hints, sample_hints
+
+    sparse = sample_hints(scene.depths, 0.03, seed=1)
+    guided = recommended(scene.images, scene.intrinsics, scene.cam_from_world, sparse)
+    unguided = recommended(scene.images, scene.intrinsics, scene.cam_from_world, depth_range=guided.depth_range)
+    assert not unguided.hints.any()
+    gt = scene.depths[0]
+    assert _err(guided.depth, gt) < 0.5 * _err(unguided.depth, gt)
+    aggregated = aggregate_hints(sparse, scene.intrinsics, scene.cam_from_world, filter="occlusion")
+    np.testing.assert_array_equal(guided.hints, aggregated)
+    values = aggregated[aggregated > 0].astype(np.float64)
+    assert guided.depth_range == pytest.approx((np.percentile(values, 1) * 0.9, np.percentile(values, 99) * 1.1))
+    assert guided.depth_range[0] < gt[gt > 0].min() * 1.05 and guided.depth_range[1] > np.percentile(gt[gt > 0], 95)
+
+
+def test_any_image_size_is_padded_and_cropped_back_in_place() -> None:
+    """The interpolation baseline passes through its hints: at 50x70 (padded to 64x96) every hint
+    pixel must come back with its own value, which fails if the padding shifted the grid."""
+    rng = np.random.default_rng(0)
+    views, height, width = 3, 50, 70
+    images = rng.integers(0, 256, (views, height, width, 3), dtype=np.uint8)
+    k = np.array([[60.0, 0, 34.5], [0, 60.0, 24.5], [0, 0, 1]])
+    poses = np.stack([np.eye(4)] * views)
+    poses[1:, 0, 3] = [0.1, -0.1]
+    sparse = np.zeros((height, width), np.float32)
+    rows, cols = rng.integers(0, height, 40), rng.integers(0, width, 40)
+    sparse[rows, cols] = rng.uniform(2.0, 4.0, 40)
+    estimator = DepthEstimator.from_baseline("interpolation", guidance="g", device="cpu")
+    result = estimator(images, np.stack([k] * views), poses, sparse)
+    assert result.depth.shape == (height, width) and result.confidence.shape == (height, width)
+    hit = sparse > 0
+    np.testing.assert_allclose(result.depth[hit], sparse[hit], rtol=1e-6)
+    np.testing.assert_array_equal(result.hints, sparse)
+    assert np.isfinite(result.depth).all() and result.depth.min() >= sparse[hit].min() - 1e-5
+
+
+def test_tensors_in_give_tensors_out_with_the_same_values(scene) -> None:
+    estimator = DepthEstimator.from_baseline("bilateral", guidance="mvg", device="cpu")
+    from mvg.hints import sample_hints
+
+    sparse = sample_hints(scene.depths, 0.05, seed=2)
+    as_numpy = estimator(scene.images, scene.intrinsics, scene.cam_from_world, sparse)
+    as_torch = estimator(
+        torch.from_numpy(scene.images), torch.from_numpy(scene.intrinsics), torch.from_numpy(scene.cam_from_world),
+        torch.from_numpy(sparse),
+    )  # fmt: skip
+    assert isinstance(as_torch.depth, torch.Tensor) and isinstance(as_numpy.depth, np.ndarray)
+    np.testing.assert_array_equal(as_torch.depth.numpy(), as_numpy.depth)
+    np.testing.assert_array_equal(as_torch.hints.numpy(), as_numpy.hints)
+    float_images = estimator(scene.images / 255.0, scene.intrinsics, scene.cam_from_world, sparse)
+    np.testing.assert_allclose(float_images.depth, as_numpy.depth, rtol=1e-5)
+
+
+def test_an_unguided_network_uses_the_sparse_depth_for_its_range_only(scene) -> None:
+    estimator = DepthEstimator.from_checkpoint(CHECKPOINTS / "patchmatchnet-dtu.pt", device="cpu")
+    assert estimator.guidance == "none"
+    from mvg.hints import sample_hints
+
+    sparse = sample_hints(scene.depths, 0.03, seed=3)
+    with_hints = estimator(scene.images, scene.intrinsics, scene.cam_from_world, sparse)
+    plain = estimator(scene.images, scene.intrinsics, scene.cam_from_world, depth_range=with_hints.depth_range)
+    assert not with_hints.hints.any()
+    np.testing.assert_array_equal(with_hints.depth, plain.depth)
+
+
+def _call(estimator, scene, **changes):
+    args = {
+        "images": scene.images, "intrinsics": scene.intrinsics, "cam_from_world": scene.cam_from_world,
+        "sparse_depth": scene.depths * (np.arange(scene.depths[0].size).reshape(scene.depths[0].shape) % 17 == 0),
+    }  # fmt: skip
+    depth_range = changes.pop("depth_range", None)
+    args.update(changes)
+    return estimator(**args, depth_range=depth_range)
+
+
+@pytest.mark.parametrize(
+    ("changes", "error", "names"),
+    [
+        ({"images": np.zeros((4, 64, 96), np.uint8)}, ValueError, "images: expected [V, H, W, 3]"),
+        ({"images": np.zeros((1, 64, 96, 3), np.uint8)}, ValueError, "images: expected at least 2 views"),
+        ({"images": np.full((4, 64, 96, 3), 200.0)}, ValueError, "divide by 255"),
+        ({"images": np.full((4, 64, 96, 3), np.nan)}, ValueError, "images: expected finite"),
+        ({"images": np.zeros((4, 64, 96, 3), np.int32)}, TypeError, "images: expected uint8"),
+        ({"intrinsics": np.eye(3)[None]}, ValueError, "intrinsics: expected shape [4, 3, 3]"),
+        ({"cam_from_world": np.full((4, 4, 4), np.nan)}, ValueError, "cam_from_world: expected finite"),
+        ({"sparse_depth": np.zeros((4, 32, 96))}, ValueError, "sparse_depth: expected shape [4, 64, 96]"),
+        ({"sparse_depth": None}, ValueError, "depth_range: needed"),
+        ({"sparse_depth": np.zeros((64, 96))}, ValueError, "holds no measurement"),
+        ({"depth_range": (5.0, 1.0)}, ValueError, "depth_range: expected (min, max) with 0 < min < max"),
+        ({"depth_range": 3.0}, ValueError, "depth_range: expected (min, max)"),
+        ({"sparse_depth": "deep"}, TypeError, "sparse_depth: expected a real"),
+    ],
+)
+def test_bad_input_names_the_argument(scene, changes, error, names) -> None:
+    estimator = DepthEstimator.from_baseline("interpolation", guidance="fmvg", device="cpu")
+    with pytest.raises(error) as info:
+        _call(estimator, scene, **changes)
+    assert names in str(info.value)
+
+
+def test_bad_settings_name_the_argument() -> None:
+    from mvg.baselines import build_baseline
+
+    with pytest.raises(ValueError, match="guidance: a guided network needs a hint mode"):
+        DepthEstimator(build_baseline("prior"), guidance="none", device="cpu")
+    with pytest.raises(ValueError, match="guidance: a baseline fills the hints"):
+        DepthEstimator.from_baseline("prior", guidance="none", device="cpu")
+    with pytest.raises(ValueError, match="guidance: expected one of"):
+        DepthEstimator(build_baseline("prior"), guidance="dense", device="cpu")
+    with pytest.raises(ValueError, match="num_depths: expected an integer >= 1"):
+        DepthEstimator(build_baseline("prior"), guidance="g", num_depths=0, device="cpu")
+    with pytest.raises(ValueError, match="baseline"):
+        DepthEstimator.from_baseline("median", device="cpu")
