@@ -9,6 +9,7 @@ Importing :mod:`mvg` has no side effects; submodules are imported on use:
   (the Rust core, ``mvg._core``).
 - :mod:`mvg.data`: scene formats, datasets and the procedural synthetic scenes.
 - :mod:`mvg.geometry`, :mod:`mvg.modulation`, :mod:`mvg.models`: the networks.
+- :mod:`mvg.infer`: depth maps and fused point clouds from arrays in memory.
 - :mod:`mvg.cli`: the ``mvg`` command line.
 """
 

@@ -8,6 +8,8 @@ the sparse depth measured in them, without writing a scene folder.
     estimator = DepthEstimator.from_checkpoint()        # the recommended model shipped with mvg
     result = estimator(images, intrinsics, cam_from_world, sparse_depth)
     result.depth, result.confidence                     # [H, W], view 0's pixel grid
+    scene = estimator.reconstruct(images, intrinsics, cam_from_world, sparse_depth)
+    scene.cloud.points, scene.depths[3].depth           # fused world points; frame 3's depth
 
 ``images [V,H,W,3]`` (uint8, or float in [0, 1]; RGB), ``intrinsics [V,3,3]``, ``cam_from_world
 [V,4,4]`` and ``sparse_depth [V,H,W]`` (or ``[H,W]``: the reference's alone; 0, negative or not
@@ -28,6 +30,7 @@ depth.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -59,6 +62,22 @@ class DepthPrediction:
     confidence: Any
     hints: Any
     depth_range: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """What :meth:`DepthEstimator.reconstruct` returns.
+
+    Attributes:
+        depths: ``{frame: DepthPrediction}`` (numpy) for every reference frame.
+        sources: ``{frame: [frames]}``, each reference's sources, best first (the first
+            ``num_views - 1`` were the network's; fusion checks up to its ``max_source_views``).
+        cloud: the fused :class:`mvg.fusion.FusedCloud` (world points, colours, frame of each).
+    """
+
+    depths: dict[int, DepthPrediction]
+    sources: dict[int, list[int]]
+    cloud: Any
 
 
 def _as_numpy(x: Any, name: str) -> np.ndarray:
@@ -160,6 +179,8 @@ class DepthEstimator:
         guidance: hint mode, one of ``"none"``, ``"g"``, ``"mvg"``, ``"fmvg"``.
         device: where the network runs (None: CUDA if available, else the CPU).
         num_depths: depth hypotheses ``D`` (``mvg eval``'s default).
+        num_views: views per prediction in :meth:`reconstruct` (the reference and its nearest
+            sources); :meth:`from_checkpoint` takes the checkpoint's.
         amp: float16 autocast on CUDA.
         num_threads: threads of the hint core (None: its default).
     """
@@ -171,6 +192,7 @@ class DepthEstimator:
         guidance: str,
         device: str | torch.device | None = None,
         num_depths: int | None = None,
+        num_views: int = 5,
         amp: bool = False,
         num_threads: int | None = None,
     ) -> None:
@@ -185,6 +207,9 @@ class DepthEstimator:
         num_depths = NUM_DEPTHS if num_depths is None else num_depths
         if isinstance(num_depths, bool) or not isinstance(num_depths, int) or num_depths < 1:
             raise ValueError(f"num_depths: expected an integer >= 1, got {num_depths!r}")
+        if isinstance(num_views, bool) or not isinstance(num_views, int) or num_views < 2:
+            raise ValueError(f"num_views: expected an integer >= 2 (a reference and a source), got {num_views!r}")
+        self.num_views = num_views
         self.device = resolve_device("auto" if device is None else str(device))
         self.model = model.to(self.device).eval()
         self.guidance = guidance
@@ -197,8 +222,8 @@ class DepthEstimator:
         cls, path: str | Path | None = None, *, device: str | torch.device | None = None, **options: Any
     ) -> "DepthEstimator":
         """The network of an mvg checkpoint (None: the recommended model shipped with mvg), with
-        the hint mode it was trained with (as ``mvg eval`` takes it). ``options``: those of the
-        class (``num_depths``, ``amp``, ``num_threads``)."""
+        the hint mode and views per sample it was trained with (as ``mvg eval`` takes them).
+        ``options``: those of the class (``num_depths``, ``num_views``, ``amp``, ``num_threads``)."""
         from mvg.checkpoint import load_model
         from mvg.commands.reconstruct import DEMO_CHECKPOINTS, packaged_checkpoint
         from mvg.evaluate import data_config_for_checkpoint
@@ -206,8 +231,9 @@ class DepthEstimator:
         if path is None:
             path = packaged_checkpoint(DEMO_CHECKPOINTS["fmvg"], option="path")
         model, checkpoint = load_model(path, "cpu")
-        guidance = data_config_for_checkpoint(checkpoint, "").guidance
-        return cls(model, guidance=guidance, device=device, **options)
+        data = data_config_for_checkpoint(checkpoint, "")
+        options = {"num_views": data.num_views, **options}
+        return cls(model, guidance=data.guidance, device=device, **options)
 
     @classmethod
     def from_baseline(
@@ -288,5 +314,69 @@ class DepthEstimator:
         )
         return DepthPrediction(kind["depth"], kind["confidence"], kind["hints"], (lo, hi))
 
+    def reconstruct(
+        self,
+        images: Any,
+        intrinsics: Any,
+        cam_from_world: Any,
+        sparse_depth: Any = None,
+        *,
+        sources: Mapping[int, Sequence[int]] | None = None,
+        depth_range: tuple[float, float] | None = None,
+        fusion: Any = None,
+        progress: bool = True,
+    ) -> Reconstruction:
+        """Depth for every frame of a sequence, fused into one point cloud (as ``mvg reconstruct``).
 
-__all__ = ["PAD_MULTIPLE", "DepthEstimator", "DepthPrediction", "restart_random_draws"]
+        Args:
+            images, intrinsics, cam_from_world, sparse_depth: ``[N,H,W,3]``, ``[N,3,3]``,
+                ``[N,4,4]``, ``[N,H,W]`` or None, as for a call, for the ``N`` frames.
+            sources: ``{reference frame: [source frames, best first]}`` (a ``pair.txt``); None:
+                every frame, with the other frames whose optical axis is within 45 degrees of
+                its own, nearest camera centre first (:func:`mvg.data.datasets.rank_sources_by_pose`).
+            depth_range: one ``(min, max)`` for every frame, or None (each frame's from its hints).
+            fusion: a :class:`mvg.fusion.FusionConfig` (None: its defaults, PatchmatchNet's).
+            progress: log or show progress over the frames.
+        """
+        from mvg.data.datasets import rank_sources_by_pose
+        from mvg.fusion import FusionConfig, ViewDepth, fuse_depth_maps
+        from mvg.progress import track
+
+        rgb = _images(images)
+        frames, height, width = rgb.shape[:3]
+        k = _cameras(intrinsics, "intrinsics", frames, 3)
+        pose = _cameras(cam_from_world, "cam_from_world", frames, 4)
+        sparse = None if sparse_depth is None else _sparse_depth(sparse_depth, frames, height, width)
+        if sources is None:
+            ranked = rank_sources_by_pose(np.linalg.inv(pose))
+            sources = {i: others for i, others in enumerate(ranked) if others}
+        pairs = _check_sources(sources, frames)
+        colours = np.round(rgb * 255).astype(np.uint8)
+        depths: dict[int, DepthPrediction] = {}
+        views: dict[int, Any] = {}
+        for ref in track(list(pairs), desc="reconstruct", unit="frame", enabled=progress):
+            sub = [ref, *pairs[ref][: self.num_views - 1]]
+            result = self(rgb[sub], k[sub], pose[sub], None if sparse is None else sparse[sub], depth_range=depth_range)
+            depths[ref] = result
+            views[ref] = ViewDepth(result.depth, k[ref], pose[ref], result.confidence, colours[ref])
+        cloud = fuse_depth_maps(views, pairs, fusion if fusion is not None else FusionConfig(), progress=progress)
+        return Reconstruction(depths, pairs, cloud)
+
+
+def _check_sources(sources: Mapping[int, Sequence[int]], frames: int) -> dict[int, list[int]]:
+    """``sources`` as ``{frame: [frames]}``, each index in ``[0, frames)``, none its own source."""
+    if not isinstance(sources, Mapping) or not sources:
+        raise ValueError(f"sources: expected {{reference frame: [source frames]}} with at least one reference, got {sources!r}")
+    pairs: dict[int, list[int]] = {}
+    for ref, others in sources.items():
+        ids = [int(ref), *(int(o) for o in others)]
+        bad = [i for i in ids if not 0 <= i < frames]
+        if bad:
+            raise ValueError(f"sources: frame indices must be in [0, {frames}), got {bad} (reference {ref})")
+        if len(ids) < 2 or ids[0] in ids[1:]:
+            raise ValueError(f"sources[{ref}]: expected at least one source frame other than the reference, got {list(others)}")
+        pairs[ids[0]] = ids[1:]
+    return pairs
+
+
+__all__ = ["PAD_MULTIPLE", "DepthEstimator", "DepthPrediction", "Reconstruction", "restart_random_draws"]

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -188,3 +189,62 @@ def test_bad_settings_name_the_argument() -> None:
         DepthEstimator(build_baseline("prior"), guidance="g", num_depths=0, device="cpu")
     with pytest.raises(ValueError, match="baseline"):
         DepthEstimator.from_baseline("median", device="cpu")
+
+
+def test_reconstruct_equals_mvg_reconstruct_on_the_same_scene(tmp_path: Path) -> None:
+    """Exact hints (every pixel of the reference's depth, interpolated: the depth itself) through
+    both paths: the same depth maps and the same fused cloud as the ``mvg reconstruct`` command,
+    and every fused point on the true surface."""
+    from mvg.cli import main
+    from mvg.data.io import read_cam_file
+    from mvg.fusion import pairs_from_file, read_ply
+
+    scene = generate_scene(5, num_views=5, height=64, width=96)
+    root = write_scene(scene, tmp_path / "scene")
+    out = tmp_path / "recon"
+    args = ["reconstruct", "--scene", str(root), "--baseline", "interpolation", "--guidance", "g", "--density", "1",
+            "--views", "3", "--out", str(out), "--min-views", "2", "--device", "cpu"]  # fmt: skip
+    assert main(args) == 0
+    cams = [read_cam_file(root / "cams" / f"{i:08d}_cam.txt") for i in range(5)]
+    estimator = DepthEstimator.from_baseline("interpolation", guidance="g", num_views=3, device="cpu")
+    from mvg.fusion import FusionConfig
+
+    result = estimator.reconstruct(
+        scene.images, np.stack([c.intrinsics for c in cams]), np.stack([c.cam_from_world for c in cams]), scene.depths,
+        sources=pairs_from_file(root / "pair.txt"), fusion=FusionConfig(min_consistent_views=2), progress=False,
+    )  # fmt: skip
+    points, colours = read_ply(out / "fused.ply")
+    # The command fuses with its batch's float32 cameras, the estimator with the float64 ones given.
+    assert result.cloud.points.shape == points.shape
+    np.testing.assert_allclose(result.cloud.points, points, rtol=0, atol=2e-5 * np.abs(points).max())
+    np.testing.assert_array_equal(result.cloud.colors, colours)
+    for frame, prediction in result.depths.items():
+        valid = scene.depths[frame] > 0
+        np.testing.assert_allclose(prediction.depth[valid], scene.depths[frame][valid], rtol=1e-6)
+    # Every fused point lies on the surface its frame sees: depth within the fusion's 1 %.
+    for frame in result.depths:
+        mine = result.cloud.points[result.cloud.view_ids == frame].astype(np.float64)
+        cam = scene.cam_from_world[frame] @ np.c_[mine, np.ones(len(mine))].T
+        uv = scene.intrinsics[frame] @ cam[:3]
+        u, v = np.rint(uv[:2] / uv[2]).astype(int)
+        gt = scene.depths[frame][v, u]
+        assert (np.abs(cam[2] - gt) <= 0.0101 * gt).all()
+    assert len(points) > 0.5 * (scene.depths > 0).sum()
+
+
+def test_reconstruct_picks_sources_by_pose_and_refuses_bad_ones(scene) -> None:
+    from mvg.data.datasets import rank_sources_by_pose
+
+    estimator = DepthEstimator.from_baseline("prior", guidance="mvg", num_views=3, device="cpu")
+    sparse = scene.depths * (np.indices(scene.depths.shape[1:]).sum(0) % 7 == 0)
+    result = estimator.reconstruct(scene.images, scene.intrinsics, scene.cam_from_world, sparse, progress=False)
+    ranked = rank_sources_by_pose(np.linalg.inv(scene.cam_from_world))
+    assert result.sources == {i: r for i, r in enumerate(ranked) if r} and set(result.depths) == set(result.sources)
+    first = estimator(scene.images[[0, *ranked[0][:2]]], scene.intrinsics[[0, *ranked[0][:2]]],
+                      scene.cam_from_world[[0, *ranked[0][:2]]], sparse[[0, *ranked[0][:2]]])  # fmt: skip
+    np.testing.assert_array_equal(result.depths[0].depth, first.depth)
+    for sources, names in [({0: [0]}, "sources[0]: expected at least one source"), ({0: [9]}, "in [0, 4)"), ({}, "at least one")]:
+        with pytest.raises(ValueError, match=re.escape(names)):
+            estimator.reconstruct(scene.images, scene.intrinsics, scene.cam_from_world, sparse, sources=sources)
+    with pytest.raises(ValueError, match="num_views: expected an integer >= 2"):
+        DepthEstimator.from_baseline("prior", num_views=1, device="cpu")

@@ -325,17 +325,18 @@ def _image_files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
 
 
-def select_sources_by_pose(
-    world_from_cam: np.ndarray, count: int, *, min_baseline: float = 0.0, max_view_angle_deg: float = 45.0
-) -> list[tuple[int, tuple[int, ...]]]:
-    """For every frame, the ``count`` nearest other frames (camera-centre distance) whose baseline is
-    at least ``min_baseline`` (pose units) and whose optical axis is within ``max_view_angle_deg``.
+def rank_sources_by_pose(
+    world_from_cam: np.ndarray, *, min_baseline: float = 0.0, max_view_angle_deg: float = 45.0
+) -> list[list[int]]:
+    """For every frame, the other frames whose baseline is at least ``min_baseline`` (pose units)
+    and whose optical axis is within ``max_view_angle_deg`` of its own, nearest (camera-centre
+    distance) first.
 
     Args:
         world_from_cam: ``[N,4,4]``.
 
     Returns:
-        ``[(ref, sources)]`` for the frames that have ``count`` such neighbours, nearest first.
+        ``N`` lists of frame indices.
     """
     centres = world_from_cam[:, :3, 3]
     axes = world_from_cam[:, :3, 2]
@@ -346,11 +347,20 @@ def select_sources_by_pose(
         ok = (dist >= min_baseline) & (axes @ axes[i] >= cos_limit)
         ok[i] = False
         candidates = np.flatnonzero(ok)
-        if candidates.size < count:
-            continue
-        nearest = candidates[np.argsort(dist[candidates], kind="stable")[:count]]
-        result.append((i, tuple(int(j) for j in nearest)))
+        result.append([int(j) for j in candidates[np.argsort(dist[candidates], kind="stable")]])
     return result
+
+
+def select_sources_by_pose(
+    world_from_cam: np.ndarray, count: int, *, min_baseline: float = 0.0, max_view_angle_deg: float = 45.0
+) -> list[tuple[int, tuple[int, ...]]]:
+    """For every frame, the ``count`` nearest other frames of :func:`rank_sources_by_pose`.
+
+    Returns:
+        ``[(ref, sources)]`` for the frames that have ``count`` such neighbours, nearest first.
+    """
+    ranked = rank_sources_by_pose(world_from_cam, min_baseline=min_baseline, max_view_angle_deg=max_view_angle_deg)
+    return [(i, tuple(others[:count])) for i, others in enumerate(ranked) if len(others) >= count]
 
 
 class RGBDSequenceDataset(_ViewDataset):
@@ -558,4 +568,12 @@ class RGBDSequenceDataset(_ViewDataset):
         return self._finish(index, views, self.name, depth_range)
 
 
-__all__ = ["POSE_CONVENTIONS", "SOURCE_SAMPLING", "MVSDataset", "RGBDSequenceDataset", "SampleRef", "select_sources_by_pose"]
+__all__ = [
+    "POSE_CONVENTIONS",
+    "SOURCE_SAMPLING",
+    "MVSDataset",
+    "RGBDSequenceDataset",
+    "SampleRef",
+    "rank_sources_by_pose",
+    "select_sources_by_pose",
+]
