@@ -8,10 +8,15 @@ estimator pads instead and returns every pixel, so this also shows what the padd
 outside it. Hints: 3 % of every view's sensor depth (``sample_hints``, seed = the keyframe's
 position), aggregated and filtered (fmvg), the same draws for every method.
 
-    python experiments/infer_native.py [--limit N] [--threads 2] [--report-only]
+With ``--cloud`` it instead reconstructs every frame of the test part (``DepthEstimator.reconstruct``:
+sources by pose, PatchmatchNet's fusion thresholds, as ``mvg reconstruct``) and scores the fused
+cloud against the sensor depth of all those frames (``mvg reconstruct --json``'s accuracy,
+completeness and F-score at 1 % of the scene size).
 
-Writes ``experiments/results/infer_native.json`` and the section :data:`TITLE` of
-docs/results/density.md, and prints the table.
+    python experiments/infer_native.py [--limit N] [--threads 2] [--cloud] [--report-only]
+
+Writes ``experiments/results/infer_native.json`` and the sections :data:`TITLE` and
+:data:`CLOUD_TITLE` of docs/results/density.md, and prints the tables.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ from runner import RESULTS, hololens_parts, write_results_section  # noqa: E402
 METHODS = ("recommended", "interpolation", "bilateral")
 REGIONS = ("frame", "crop", "border")
 TITLE = "Every pixel at native size: the in-memory estimator on the HoloLens test keyframes"
+CLOUD_TITLE = "Fused point clouds at native size: every HoloLens test frame"
+CLOUD_METRICS = ("accuracy", "completeness", "fscore", "num_pred")
 
 
 def region_masks(height: int, width: int, stride: int = 32) -> dict[str, np.ndarray]:
@@ -56,34 +63,101 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--limit", type=int, default=None, help="first N test keyframes only")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--density", type=float, default=0.03)
-    parser.add_argument("--report-only", action="store_true", help="rewrite the section from the saved JSON")
+    parser.add_argument("--cloud", action="store_true", help="reconstruct and score the fused clouds (instead of the depth part)")
+    parser.add_argument("--report-only", action="store_true", help="rewrite the sections from the saved JSON")
     args = parser.parse_args(argv)
     out = RESULTS / "infer_native.json"
     if not args.report_only:
+        import torch
+
         from mvg.fsutil import atomic_write_text
 
-        atomic_write_text(out, json.dumps(measure(args), indent=2) + "\n")
-    report(json.loads(out.read_text()))
+        torch.set_num_threads(args.threads)
+        saved = json.loads(out.read_text()) if out.is_file() else {}
+        result = {**saved, "cloud": measure_cloud(args)} if args.cloud else {**saved, **measure(args)}
+        atomic_write_text(out, json.dumps(result, indent=2) + "\n")
+    result = json.loads(out.read_text())
+    if "err_rel_0.02_nonhint" in result:
+        report(result)
+    if "cloud" in result:
+        report_cloud(result["cloud"])
     return 0
+
+
+def test_part():
+    """The HoloLens test part (:func:`runner.hololens_parts`) as an RGB-D dataset of 4-view keyframes."""
+    from mvg.data import RGBDSequenceDataset
+
+    _, test_root = hololens_parts(0.6)
+    return RGBDSequenceDataset(test_root, poses="world_from_cam", depth_scale=1000, keyframes="keyframes.txt", num_views=4)
+
+
+def estimators() -> dict:
+    """The compared methods by name (:data:`METHODS`), on the CPU."""
+    from mvg.infer import DepthEstimator
+
+    return {
+        "recommended": DepthEstimator.from_checkpoint(device="cpu"),
+        "interpolation": DepthEstimator.from_baseline("interpolation", guidance="fmvg", num_views=4, device="cpu"),
+        "bilateral": DepthEstimator.from_baseline("bilateral", guidance="fmvg", num_views=4, device="cpu"),
+    }
+
+
+def measure_cloud(args: argparse.Namespace) -> dict:
+    """Reconstruct every test frame with every method; the fused clouds' metrics and times."""
+    from mvg.commands.reconstruct import cloud_metrics
+    from mvg.geometry import depth_to_points
+    from mvg.hints import sample_hints
+    import torch
+
+    dataset = test_part()
+    frames = [dataset.read_frame(p) for p in range(len(dataset.image_paths))][: args.limit]
+    depths = np.stack([f.depth for f in frames])
+    images = np.stack([f.image for f in frames])
+    intrinsics = np.stack([f.intrinsics for f in frames])
+    cam_from_world = np.stack([f.cam_from_world for f in frames])
+    sparse = np.stack([sample_hints(d, args.density, seed=i) for i, d in enumerate(depths)])
+    points = depth_to_points(torch.from_numpy(depths.astype(np.float64)), torch.from_numpy(intrinsics), torch.from_numpy(cam_from_world)).numpy()
+    reference = points[depths > 0]
+    out: dict = {"frames": len(frames), "size": list(depths.shape[1:]), "density": args.density, "threads": args.threads}
+    for method, estimator in estimators().items():
+        start = time.perf_counter()
+        scene = estimator.reconstruct(images, intrinsics, cam_from_world, sparse, progress=False)
+        seconds = time.perf_counter() - start
+        out[method] = {**cloud_metrics(scene.cloud.points, reference), "seconds": seconds, "references": len(scene.depths)}
+        print(f"{method}: {len(scene.cloud)} points, {seconds:.0f} s", file=sys.stderr)
+    return out
+
+
+def report_cloud(result: dict) -> None:
+    """Write the section :data:`CLOUD_TITLE` and print it."""
+    height, width = result["size"]
+    lines = [
+        f"`python experiments/infer_native.py --cloud` ({result['frames']} frames at {width}x{height}, "
+        f"{result['density']:.0%} hints from each frame's sensor depth, fmvg; each frame a reference with its 3 "
+        "nearest frames that look the same way; PatchmatchNet's fusion thresholds; against the sensor depth of every "
+        f"frame, F-score at 1 % of the scene size; {result['threads']} CPU threads):",
+        "",
+        "| method | accuracy (m) | completeness (m) | F-score | points | s |",
+        "|---|---|---|---|---|---|",
+        *(
+            f"| {m} | {result[m]['accuracy']:.4f} | {result[m]['completeness']:.4f} | {result[m]['fscore']:.3f} | "
+            f"{result[m]['num_pred']:.0f} | {result[m]['seconds']:.0f} |"
+            for m in METHODS
+        ),
+    ]
+    body = "\n".join(lines)
+    write_results_section(CLOUD_TITLE, body)
+    print(body)
 
 
 def measure(args: argparse.Namespace) -> dict:
     """Run every method on every test keyframe; the pooled error rates and times."""
 
-    import torch
-
-    from mvg.data import RGBDSequenceDataset
     from mvg.hints import sample_hints
-    from mvg.infer import DepthEstimator
 
-    torch.set_num_threads(args.threads)
-    _, test_root = hololens_parts(0.6)
-    dataset = RGBDSequenceDataset(test_root, poses="world_from_cam", depth_scale=1000, keyframes="keyframes.txt", num_views=4)
-    estimators = {
-        "recommended": DepthEstimator.from_checkpoint(device="cpu"),
-        "interpolation": DepthEstimator.from_baseline("interpolation", guidance="fmvg", device="cpu"),
-        "bilateral": DepthEstimator.from_baseline("bilateral", guidance="fmvg", device="cpu"),
-    }
+    dataset = test_part()
+    estimators_by_name = estimators()
     counts = {m: {r: [0, 0] for r in REGIONS} for m in METHODS}
     seconds = {m: 0.0 for m in METHODS}
     refs = dataset.samples[: args.limit]
@@ -97,7 +171,7 @@ def measure(args: argparse.Namespace) -> dict:
         cam_from_world = np.stack([v.cam_from_world for v in views])
         regions = region_masks(*depths.shape[1:])
         size = depths.shape[1:]
-        for method, estimator in estimators.items():
+        for method, estimator in estimators_by_name.items():
             start = time.perf_counter()
             result = estimator(images, intrinsics, cam_from_world, sparse)
             seconds[method] += time.perf_counter() - start

@@ -217,6 +217,7 @@ RESULT_PAGES: dict[str, str] = {
     "Error against hint density: interpolation, prior and networks": "density.md",
     "Upstream weights: PatchmatchNet from DTU, fine-tuned with guidance": "pretrained.md",
     "Every pixel at native size: the in-memory estimator on the HoloLens test keyframes": "density.md",
+    "Fused point clouds at native size: every HoloLens test frame": "density.md",
 }
 
 
