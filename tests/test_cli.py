@@ -128,6 +128,44 @@ def test_reconstruct_writes_depths_and_the_fused_cloud(workspace, tmp_path):
     _check_cloud_metrics(json.loads(metrics_path.read_text()), scene, points)
 
 
+def test_reconstruct_an_rgbd_sequence(tmp_path):
+    """``--layout rgbd``: a generated scene written as a DeepVideoMVS-style sequence (mm depth PNGs,
+    camera-to-world poses). Interpolating every pixel of each frame's own depth gives that depth
+    back, so the depth maps are the sequence's, the metrics are exact and the cloud lies on it."""
+    from mvg.commands.reconstruct import fusion_pairs
+    from mvg.data import RGBDSequenceDataset, io
+    from mvg.data.synth import generate_scene
+    from mvg.fusion import read_ply
+
+    scene = generate_scene(6, num_views=6, height=64, width=96)
+    seq = tmp_path / "seq"
+    for k in range(6):
+        io.write_image(seq / "images" / f"{k:05d}.png", scene.images[k])
+        io.write_depth_png(seq / "depth" / f"{k:05d}.png", scene.depths[k], 1000.0)
+    world_from_cam = np.linalg.inv(scene.cam_from_world)
+    (seq / "poses.txt").write_text("".join(" ".join(f"{v:.17g}" for v in m.reshape(-1)) + "\n" for m in world_from_cam))
+    (seq / "K.txt").write_text("".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in scene.intrinsics[0]))
+    assert np.allclose(scene.intrinsics, scene.intrinsics[0])
+    out, metrics = tmp_path / "rec", tmp_path / "rec.json"
+    args = ["reconstruct", "--scene", str(seq), "--layout", "rgbd", "--poses", "world_from_cam", "--baseline", "interpolation",
+            "--guidance", "g", "--density", "1", "--views", "3", "--min-views", "2", "--out", str(out), "--json", str(metrics),
+            "--device", "cpu"]  # fmt: skip
+    assert main(args) == 0
+    dataset = RGBDSequenceDataset(seq, poses="world_from_cam", num_views=3)
+    pairs = fusion_pairs(dataset)
+    assert sorted(pairs) == sorted(s.ref for s in dataset.samples) and len(pairs) == 6
+    for sample in dataset.samples:
+        assert pairs[sample.ref][:2] == list(sample.sources) and sample.ref not in pairs[sample.ref]
+        stored = io.read_depth_png(seq / "depth" / f"{sample.ref:05d}.png", 1000.0)
+        estimate = io.read_pfm(out / "depth_est" / f"{sample.ref:08d}.pfm")
+        np.testing.assert_allclose(estimate[stored > 0], stored[stored > 0], rtol=1e-6)
+    result = json.loads(metrics.read_text())
+    assert result["views"] == 6 and result["depth"]["err_rel_0.01"] == 0.0
+    points, _ = read_ply(out / "fused.ply")
+    assert len(points) == result["points"] > 0.5 * (scene.depths > 0).sum()
+    assert result["cloud"]["accuracy"] < 1e-3 * result["cloud"]["scale"]
+
+
 def _check_cloud_metrics(metrics, scene, points):
     """The JSON's cloud metrics against the GT cloud back-projected here with numpy."""
     from mvg.data.io import read_cam_file, read_pfm

@@ -45,15 +45,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint written by mvg train")
     add_baseline_argument(parser, "instead of --ckpt")
     parser.add_argument("--data", type=Path, required=True, help="scene folder or dataset root")
-    parser.add_argument("--layout", default="mvsnet", help="mvsnet (default) or rgbd")
-    parser.add_argument("--poses", default=None, help="rgbd layout: cam_from_world or world_from_cam")
-    parser.add_argument("--depth-scale", type=float, default=None, help="rgbd layout: depth PNG units per scene unit")
+    add_layout_arguments(parser)
     parser.add_argument("--split", default=None, help="list of a dataset root (default: test.txt if present, else all)")
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--limit", type=int, default=None, metavar="N", help="evaluate only the first N samples")
     parser.add_argument("--json", type=Path, default=None, help="write the metrics to this JSON file")
     parser.add_argument("--save", type=Path, default=None, metavar="DIR", help="write depth/confidence PFMs here")
     add_data_arguments(parser)
+
+
+def add_layout_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--layout``, ``--poses`` and ``--depth-scale`` (``eval`` and ``reconstruct``)."""
+    parser.add_argument("--layout", default="mvsnet", help="mvsnet (default) or rgbd")
+    parser.add_argument("--poses", default=None, help="rgbd layout: cam_from_world or world_from_cam")
+    parser.add_argument("--depth-scale", type=float, default=None, help="rgbd layout: depth PNG units per scene unit")
+
+
+def layout_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The DataConfig fields of :func:`add_layout_arguments` (None = not given)."""
+    return {"layout": args.layout, "poses": args.poses, "depth_scale": args.depth_scale}
 
 
 def add_baseline_argument(parser: argparse.ArgumentParser, when: str) -> None:
@@ -154,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
 
     device = resolve_device(args.device)
     model, checkpoint = load_predictor(args, device)
-    extra = {"layout": args.layout, "poses": args.poses, "depth_scale": args.depth_scale, "split": args.split}
+    extra = {**layout_overrides(args), "split": args.split}
     data = predictor_data_config(args, model, checkpoint, args.data, **extra)
     if checkpoint is None:
         log.info("%s baseline: %s hints at density %g, %d views, seed %d", model.name, data.guidance, data.density, data.num_views, data.seed)

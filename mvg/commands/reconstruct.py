@@ -5,6 +5,7 @@
     mvg reconstruct --scene SCENE [--ckpt CKPT --guidance fmvg --density 0.03 --out DIR
                     --min-views 3 --min-confidence 0.8 --max-reproj-error 1 --max-rel-depth-error 0.01]
     mvg reconstruct --scene SCENE --baseline interpolation|prior|bilateral --guidance fmvg --density 0.03 [...]
+    mvg reconstruct --scene SEQUENCE --layout rgbd --poses world_from_cam [--depth-scale 1000] [...]
 
 Without ``--ckpt`` the guided demo network shipped with mvg (``mvg/checkpoints/demo-fmvg.pt``)
 is used; ``--baseline NAME`` uses a no-network baseline of :mod:`mvg.baselines` instead (the
@@ -12,6 +13,11 @@ hints filled; ``--guidance`` and ``--density`` required, confidence 1, so ``--mi
 keeps every pixel and the fusion filters by geometric consistency alone). Writes
 ``OUT/fused.ply``, ``OUT/depth_est/*.pfm``, ``OUT/confidence/*.pfm`` and ``OUT/pictures/*.png``
 (depth in the turbo colormap). The fusion thresholds default to PatchmatchNet's (used by the paper).
+
+A scene is an MVSNet folder (``images/``, ``cams/``, ``pair.txt``), or with ``--layout rgbd`` an
+RGB-D sequence (:class:`mvg.data.RGBDSequenceDataset`: frames, depth maps, poses; the hints are
+sampled from its depth maps): every frame with enough sources is a reference, and the fusion checks
+its sources and then every other frame that looks the same way, nearest first (:func:`fusion_pairs`).
 """
 
 from __future__ import annotations
@@ -27,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from mvg.commands.eval import add_baseline_argument, add_data_arguments, load_predictor, make_loader
-from mvg.commands.eval import predictor_data_config
+from mvg.commands.eval import add_baseline_argument, add_data_arguments, add_layout_arguments, layout_overrides
+from mvg.commands.eval import load_predictor, make_loader, predictor_data_config
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +90,8 @@ def fusion_config(args: argparse.Namespace):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The arguments of ``mvg reconstruct``."""
-    parser.add_argument("--scene", type=Path, required=True, help="scene folder (MVSNet layout)")
+    parser.add_argument("--scene", type=Path, required=True, help="scene folder (MVSNet layout, or an RGB-D sequence with --layout rgbd)")
+    add_layout_arguments(parser)
     parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: the packaged guided demo network)")
     add_baseline_argument(parser, "instead of a checkpoint")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: SCENE/mvg)")
@@ -128,6 +135,20 @@ def check_scene(scene: Path) -> dict[int, list[int]]:
     views = set(pairs) | {s for sources in pairs.values() for s in sources}
     if len(views) < 2 or not any(pairs.values()):
         raise DataError(scene, f"a multi-view scene needs at least 2 views with sources, found {len(views)} view(s)")
+    return pairs
+
+
+def fusion_pairs(dataset: Any) -> dict[int, list[int]]:
+    """The sources the fusion checks for each reference of an RGB-D sequence ``dataset``: the
+    sample's own, then every other frame within 45 degrees of its axis, nearest first
+    (:func:`mvg.data.datasets.rank_sources_by_pose`), as a ``pair.txt`` lists up to 10."""
+    from mvg.data.datasets import rank_sources_by_pose
+
+    ranked = rank_sources_by_pose(np.linalg.inv(dataset.cam_from_world))
+    pairs = {}
+    for sample in dataset.samples:
+        own = list(sample.sources)
+        pairs[sample.ref] = own + [f for f in ranked[sample.ref] if f not in own]
     return pairs
 
 
@@ -224,13 +245,17 @@ def run(args: argparse.Namespace) -> int:
     from mvg.train import build_dataset, resolve_device
 
     fusion = fusion_config(args)
-    pairs = check_scene(args.scene)
+    rgbd = args.layout == "rgbd"
+    pairs = None if rgbd else check_scene(args.scene)
     device = resolve_device(args.device)
     default = None if args.ckpt is not None or args.baseline is not None else packaged_checkpoint(DEMO_CHECKPOINTS["fmvg"])
     model, checkpoint = load_predictor(args, device, default_ckpt=default)
-    choose_hint_source(args, args.scene)
-    data = predictor_data_config(args, model, checkpoint, args.scene)
+    if not rgbd:
+        choose_hint_source(args, args.scene)
+    data = predictor_data_config(args, model, checkpoint, args.scene, **layout_overrides(args))
     dataset = build_dataset(data)
+    if pairs is None:
+        pairs = fusion_pairs(dataset)
     out = args.out if args.out is not None else args.scene / "mvg"
     prediction = predict_scene(model, dataset, device=device, workers=args.workers)
     save_predictions(prediction, out)
