@@ -44,6 +44,9 @@ log = logging.getLogger(__name__)
 #: Image sides are padded to a multiple of this (what every mvg network accepts; the datasets'
 #: default stride).
 PAD_MULTIPLE = 32
+#: How far the last rows of intrinsics ``[3,3]`` and poses ``[4,4]`` may be from ``[0, 0, 1]`` and
+#: ``[0, 0, 0, 1]`` (the hint core's tolerances, ``rust/mvg-core/src/camera.rs``).
+LAST_ROW_TOLERANCE = {3: 1e-6, 4: 1e-3}
 
 
 @dataclass(frozen=True)
@@ -120,6 +123,11 @@ def _cameras(x: Any, name: str, views: int, size: int) -> np.ndarray:
         raise ValueError(f"{name}: expected shape [{views}, {size}, {size}] (one per image), got {list(arr.shape)}")
     if not np.isfinite(arr).all():
         raise ValueError(f"{name}: expected finite values, found NaN or inf")
+    last = np.eye(size)[-1]
+    bad = np.flatnonzero((np.abs(arr[:, -1] - last) > LAST_ROW_TOLERANCE[size]).any(axis=1))
+    if bad.size:
+        what = "a pixel intrinsic matrix" if size == 3 else "a rigid 4x4 pose"
+        raise ValueError(f"{name}[{bad[0]}]: last row is {arr[bad[0], -1].tolist()}; expected {last.tolist()} ({what})")
     return arr
 
 

@@ -161,6 +161,8 @@ def _call(estimator, scene, **changes):
         ({"images": np.zeros((4, 64, 96, 3), np.int32)}, TypeError, "images: expected uint8"),
         ({"intrinsics": np.eye(3)[None]}, ValueError, "intrinsics: expected shape [4, 3, 3]"),
         ({"cam_from_world": np.full((4, 4, 4), np.nan)}, ValueError, "cam_from_world: expected finite"),
+        ({"cam_from_world": np.ones((4, 4, 4))}, ValueError, "cam_from_world[0]: last row is [1.0, 1.0, 1.0, 1.0]"),
+        ({"intrinsics": np.zeros((4, 3, 3))}, ValueError, "intrinsics[0]: last row is [0.0, 0.0, 0.0]"),
         ({"sparse_depth": np.zeros((4, 32, 96))}, ValueError, "sparse_depth: expected shape [4, 64, 96]"),
         ({"sparse_depth": None}, ValueError, "depth_range: needed"),
         ({"sparse_depth": np.zeros((64, 96))}, ValueError, "holds no measurement"),
