@@ -14,12 +14,13 @@ from pathlib import Path
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from mvg.checkpoint import load_checkpoint, load_model, save_checkpoint
 from mvg.cli import main
 from mvg.config import from_dict, to_dict
 from mvg.models import build_model, model_from_config
-from mvg.models.blend import HintBlend, hint_density
+from mvg.models.blend import HintBlend, hint_density, window_fraction
 from mvg.models.fallback import select_samples
 from mvg.models.guidenet import hint_prior
 from test_models_variance import build, make_batch, with_hints
@@ -164,6 +165,17 @@ def test_hint_density_counts_hints_in_windows() -> None:
     # The centre window holds 1 of 225 pixels; a corner window (8x8 of it inside) holds none.
     assert float(density[0, 0, 15, 15]) == pytest.approx(math.log1p(1000 / 225))
     assert float(density[0, 0, 0, 0]) == 0.0
+
+
+@pytest.mark.parametrize(("shape", "window"), [((2, 1, 37, 53), 15), ((1, 1, 40, 70), 63), ((1, 1, 9, 12), 63), ((1, 1, 5, 6), 1)])
+def test_window_fraction_is_avg_pool_to_the_bit(shape, window) -> None:
+    """The prefix-sum box against torch's own pooling (the independent reference), borders and
+    images smaller than the window included."""
+    valid = torch.rand(shape, generator=torch.Generator().manual_seed(window)) < 0.3
+    expected = F.avg_pool2d(valid.float(), window, stride=1, padding=window // 2, count_include_pad=False)
+    assert torch.equal(window_fraction(valid, window), expected)
+    with pytest.raises(ValueError, match="window: expected an odd number"):
+        window_fraction(valid, 4)
 
 
 def test_config_errors_name_the_argument() -> None:

@@ -70,9 +70,31 @@ def hint_density(valid: torch.Tensor, windows: tuple[int, ...] = _DENSITY_WINDOW
     Returns:
         ``[B, len(windows), H, W]`` in ``valid``'s device, float32.
     """
-    mask = valid.float()
-    maps = [F.avg_pool2d(mask, k, stride=1, padding=k // 2, count_include_pad=False) for k in windows]
+    maps = [window_fraction(valid, k) for k in windows]
     return torch.log1p(1000.0 * torch.cat(maps, dim=1))
+
+
+def window_fraction(valid: torch.Tensor, window: int) -> torch.Tensor:
+    """Fraction of ``True`` pixels of ``valid [B,1,H,W]`` in the ``window x window`` box around each
+    pixel (clipped to the image), float32: ``avg_pool2d(valid, window, stride=1, padding=window // 2,
+    count_include_pad=False)`` to the bit, from integer prefix sums (count and size are exact
+    integers, so one correctly rounded division), in O(1) per pixel instead of O(window^2)."""
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"window: expected an odd number of pixels >= 1, got {window}")
+    r = window // 2
+    height, width = valid.shape[-2:]
+    counts = valid.to(torch.int32)
+    sums = F.pad(counts, (r + 1, r)).cumsum(-1)
+    sums = sums[..., window:] - sums[..., :-window]
+    sums = F.pad(sums, (0, 0, r + 1, r)).cumsum(-2)
+    sums = sums[..., window:, :] - sums[..., :-window, :]
+
+    def inside(n: int) -> torch.Tensor:
+        i = torch.arange(n, device=valid.device)
+        return (i + r).clamp(max=n - 1) - (i - r).clamp(min=0) + 1
+
+    area = inside(height)[:, None] * inside(width)[None, :]
+    return sums.float() / area.float()
 
 
 class BlendHead(nn.Module):
@@ -332,4 +354,4 @@ def blend_run_config(network_run: Mapping[str, Any] | None, model: HintBlend, ou
     return wrapper_run_config(network_run, model, out, freeze=["network"])
 
 
-__all__ = ["BlendHead", "HintBlend", "blend_from_checkpoint", "blend_run_config", "hint_density"]
+__all__ = ["BlendHead", "HintBlend", "blend_from_checkpoint", "blend_run_config", "hint_density", "window_fraction"]
