@@ -154,6 +154,17 @@ def _check_range(depth_range: Any) -> tuple[float, float]:
     return lo, hi
 
 
+def _choose_range(given: Any, found: tuple[float, float] | None, *, sparse_given: bool) -> tuple[float, float]:
+    """The ``depth_range`` given (checked), else the one ``found`` from the hints, else an error
+    that says why there is none."""
+    if given is not None:
+        return _check_range(given)
+    if found is not None:
+        return found
+    why = "sparse_depth holds no measurement in the reference view's field of view" if sparse_given else "no sparse_depth was given"
+    raise ValueError(f"depth_range: needed to place the depth hypotheses, since {why} (pass depth_range=(min, max))")
+
+
 def _padded(x: torch.Tensor, height: int, width: int, mode: str) -> torch.Tensor:
     """``x [..,h,w]`` padded on the right and bottom to ``height x width``."""
     pad = (0, width - x.shape[-1], 0, height - x.shape[-2])
@@ -279,7 +290,7 @@ class DepthEstimator:
         """Depth of view 0 from ``images [V,H,W,3]``, ``intrinsics [V,3,3]``, ``cam_from_world
         [V,4,4]`` and ``sparse_depth [V,H,W]`` or ``[H,W]`` (see the module docs); ``depth_range``
         ``(min, max)`` or None (from the hints; then ``sparse_depth`` must hold some)."""
-        from mvg.data.sample import depth_hypotheses, depth_range_from
+        from mvg.data.sample import depth_range_from
         from mvg.evaluate import predict
 
         rgb = _images(images)
@@ -292,25 +303,10 @@ class DepthEstimator:
         if sparse is not None and (self.guidance != "none" or depth_range is None):
             hints, aggregated = self._hints(sparse, k, pose)
             found = depth_range_from(aggregated)
-        if depth_range is not None:
-            lo, hi = _check_range(depth_range)
-        elif found is not None:
-            lo, hi = found
-        else:
-            why = "no sparse_depth was given" if sparse_depth is None else "sparse_depth holds no measurement in the reference view's field of view"
-            raise ValueError(f"depth_range: needed to place the depth hypotheses, since {why} (pass depth_range=(min, max))")
+        lo, hi = _choose_range(depth_range, found, sparse_given=sparse is not None)
         if self.guidance != "none" and not hints.any():
             log.info("no hint reaches the reference view: the network runs without hints")
-        pad_h, pad_w = _round_up(height, PAD_MULTIPLE), _round_up(width, PAD_MULTIPLE)
-        batch = {
-            "images": _padded(torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2))), pad_h, pad_w, "replicate")[None],
-            "intrinsics": torch.from_numpy(k.astype(np.float32))[None],
-            "cam_from_world": torch.from_numpy(pose.astype(np.float32))[None],
-            "depth_values": depth_hypotheses(lo, hi, self.num_depths)[None],
-            "depth_min": torch.tensor([lo], dtype=torch.float32),
-            "depth_max": torch.tensor([hi], dtype=torch.float32),
-            "hints": _padded(torch.from_numpy(np.ascontiguousarray(hints)), pad_h, pad_w, "constant")[None, None],
-        }
+        batch = self._batch(rgb, k, pose, hints, (lo, hi))
         restart_random_draws(self.model)
         _, outputs = next(predict(self.model, [batch], device=self.device, amp=self.amp, progress=False))
         out = {name: outputs[name][0, :height, :width].contiguous() for name in ("depth", "confidence")}
@@ -321,6 +317,28 @@ class DepthEstimator:
             else {name: value.numpy() for name, value in out.items()}
         )
         return DepthPrediction(kind["depth"], kind["confidence"], kind["hints"], (lo, hi))
+
+    def _batch(
+        self, rgb: np.ndarray, k: np.ndarray, pose: np.ndarray, hints: np.ndarray, depth_range: tuple[float, float]
+    ) -> dict[str, torch.Tensor]:
+        """The collated one-sample batch ``mvg eval`` would build, padded to :data:`PAD_MULTIPLE`:
+        ``images [1,V,3,H',W']``, ``intrinsics [1,V,3,3]``, ``cam_from_world [1,V,4,4]``,
+        ``depth_values [1,D]``, ``depth_min [1]``, ``depth_max [1]``, ``hints [1,1,H',W']``."""
+        from mvg.data.sample import depth_hypotheses
+
+        height, width = rgb.shape[1:3]
+        pad_h, pad_w = _round_up(height, PAD_MULTIPLE), _round_up(width, PAD_MULTIPLE)
+        lo, hi = depth_range
+        images = torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2)))
+        return {
+            "images": _padded(images, pad_h, pad_w, "replicate")[None],
+            "intrinsics": torch.from_numpy(k.astype(np.float32))[None],
+            "cam_from_world": torch.from_numpy(pose.astype(np.float32))[None],
+            "depth_values": depth_hypotheses(lo, hi, self.num_depths)[None],
+            "depth_min": torch.tensor([lo], dtype=torch.float32),
+            "depth_max": torch.tensor([hi], dtype=torch.float32),
+            "hints": _padded(torch.from_numpy(np.ascontiguousarray(hints)), pad_h, pad_w, "constant")[None, None],
+        }
 
     def reconstruct(
         self,
