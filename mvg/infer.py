@@ -99,7 +99,8 @@ def _images(images: Any) -> np.ndarray:
     """``images [V,H,W,3]`` as float32 in [0, 1]."""
     arr = _as_numpy(images, "images")
     if arr.ndim != 4 or arr.shape[-1] != 3:
-        raise ValueError(f"images: expected [V, H, W, 3] RGB images, got shape {list(arr.shape)}")
+        hint = " (channels first? pass images.permute(0, 2, 3, 1))" if arr.ndim == 4 and arr.shape[1] == 3 else ""
+        raise ValueError(f"images: expected [V, H, W, 3] RGB images, got shape {list(arr.shape)}{hint}")
     if arr.shape[0] < 2:
         raise ValueError(f"images: expected at least 2 views (the reference and a source), got {arr.shape[0]}")
     if arr.dtype == np.uint8:

@@ -155,6 +155,7 @@ def _call(estimator, scene, **changes):
     ("changes", "error", "names"),
     [
         ({"images": np.zeros((4, 64, 96), np.uint8)}, ValueError, "images: expected [V, H, W, 3]"),
+        ({"images": np.zeros((4, 3, 64, 96), np.uint8)}, ValueError, "channels first? pass images.permute(0, 2, 3, 1)"),
         ({"images": np.zeros((1, 64, 96, 3), np.uint8)}, ValueError, "images: expected at least 2 views"),
         ({"images": np.full((4, 64, 96, 3), 200.0)}, ValueError, "divide by 255"),
         ({"images": np.full((4, 64, 96, 3), np.nan)}, ValueError, "images: expected finite"),
