@@ -81,7 +81,9 @@ def in_bbox(points: np.ndarray, bbox_min: np.ndarray, bbox_max: np.ndarray) -> n
     return np.all((points >= lo) & (points <= hi), axis=1)
 
 
-def nearest_distances(query: np.ndarray, reference: np.ndarray, *, max_distance: float | None = None) -> np.ndarray:
+def nearest_distances(
+    query: np.ndarray, reference: np.ndarray, *, max_distance: float | None = None, workers: int = -1
+) -> np.ndarray:
     """Distance from each query point to its nearest reference point.
 
     Args:
@@ -89,6 +91,7 @@ def nearest_distances(query: np.ndarray, reference: np.ndarray, *, max_distance:
         reference: ``[M, 3]``.
         max_distance: neighbours farther than this are not searched; such distances (and all
             distances when ``reference`` is empty) are ``max_distance``, or inf without a cap.
+        workers: threads of the search (-1: every CPU); the distances do not depend on it.
 
     Returns:
         ``[N]`` float64.
@@ -103,7 +106,9 @@ def nearest_distances(query: np.ndarray, reference: np.ndarray, *, max_distance:
     if len(reference) == 0:
         return np.full(len(query), cap, dtype=np.float64)
     tree = cKDTree(reference)
-    dist, _ = tree.query(query, k=1, distance_upper_bound=cap)
+    if isinstance(workers, bool) or not isinstance(workers, int) or not (workers >= 1 or workers == -1):
+        raise ValueError(f"workers: expected a thread count >= 1 or -1 (every CPU), got {workers!r}")
+    dist, _ = tree.query(query, k=1, distance_upper_bound=cap, workers=workers)
     return np.minimum(np.asarray(dist, dtype=np.float64), cap)
 
 

@@ -182,6 +182,9 @@ def test_nearest_distances_match_brute_force():
     np.testing.assert_allclose(nearest_distances(q, r), brute, rtol=1e-12)
     np.testing.assert_allclose(nearest_distances(q, r, max_distance=0.3), np.minimum(brute, 0.3), rtol=1e-12)
     assert np.all(nearest_distances(q, np.zeros((0, 3)), max_distance=5.0) == 5.0)
+    np.testing.assert_array_equal(nearest_distances(q, r, workers=1), nearest_distances(q, r, workers=2))
+    with pytest.raises(ValueError, match="workers: expected a thread count"):
+        nearest_distances(q, r, workers=0)
 
 
 def test_pointcloud_bad_input():
