@@ -273,6 +273,8 @@ def _write_metrics(path: Path, scene: Path, prediction: ScenePrediction, points:
     from mvg.fsutil import atomic_write_text
 
     reference = gt_cloud(prediction)
+    if reference is not None and len(reference):
+        log.info("cloud metrics: nearest neighbours of %d fused and %d GT points", len(points), len(reference))
     result = {
         "scene": str(scene),
         "views": len(prediction.views),
