@@ -98,9 +98,10 @@ def _is_tensor(x: Any) -> bool:
     return tensor is not None and isinstance(x, tensor)
 
 
-def _to_numpy(x: Any, name: str, dtype: type) -> np.ndarray:
-    """``x`` (array-like or torch tensor) as a C-contiguous array of ``dtype``; copies only
-    when the dtype, layout or device requires it."""
+def _to_numpy(x: Any, name: str, dtype: type | None) -> np.ndarray:
+    """``x`` (array-like or torch tensor) as a C-contiguous array of ``dtype`` (None: its own,
+    float32 for a half-precision tensor); copies only when the dtype, layout or device requires
+    it. Also :mod:`mvg.infer`'s conversion."""
     if _is_tensor(x):
         t = x.detach()
         if t.dtype in (_torch_dtype("float16"), _torch_dtype("bfloat16")):

@@ -39,6 +39,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from mvg.hints import _to_numpy
+
 log = logging.getLogger(__name__)
 
 #: Image sides are padded to a multiple of this (what every mvg network accepts; the datasets'
@@ -83,21 +85,9 @@ class Reconstruction:
     cloud: Any
 
 
-def _as_numpy(x: Any, name: str) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().numpy()
-    try:
-        arr = np.asarray(x)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name}: expected an array or tensor, got {type(x).__name__}") from exc
-    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
-        raise TypeError(f"{name}: expected a real floating-point or integer array, got dtype {arr.dtype}")
-    return arr
-
-
 def _images(images: Any) -> np.ndarray:
     """``images [V,H,W,3]`` as float32 in [0, 1]."""
-    arr = _as_numpy(images, "images")
+    arr = _to_numpy(images, "images", None)
     if arr.ndim != 4 or arr.shape[-1] != 3:
         hint = " (channels first? pass images.permute(0, 2, 3, 1))" if arr.ndim == 4 and arr.shape[1] == 3 else ""
         raise ValueError(f"images: expected [V, H, W, 3] RGB images, got shape {list(arr.shape)}{hint}")
@@ -119,7 +109,7 @@ def _images(images: Any) -> np.ndarray:
 
 
 def _cameras(x: Any, name: str, views: int, size: int) -> np.ndarray:
-    arr = _as_numpy(x, name).astype(np.float64)
+    arr = _to_numpy(x, name, np.float64)
     if arr.shape != (views, size, size):
         raise ValueError(f"{name}: expected shape [{views}, {size}, {size}] (one per image), got {list(arr.shape)}")
     if not np.isfinite(arr).all():
@@ -134,7 +124,7 @@ def _cameras(x: Any, name: str, views: int, size: int) -> np.ndarray:
 
 def _sparse_depth(x: Any, views: int, height: int, width: int) -> np.ndarray:
     """``sparse_depth`` as float32 ``[V,H,W]`` with every non-measurement 0."""
-    arr = _as_numpy(x, "sparse_depth").astype(np.float32)
+    arr = _to_numpy(x, "sparse_depth", np.float32)
     if arr.shape == (height, width):
         arr = np.concatenate([arr[None], np.zeros((views - 1, height, width), np.float32)])
     if arr.shape != (views, height, width):
@@ -169,11 +159,7 @@ def _choose_range(given: Any, found: tuple[float, float] | None, *, sparse_given
 def _padded(x: torch.Tensor, height: int, width: int, mode: str) -> torch.Tensor:
     """``x [..,h,w]`` padded on the right and bottom to ``height x width``."""
     pad = (0, width - x.shape[-1], 0, height - x.shape[-2])
-    if not any(pad):
-        return x
-    if mode == "replicate":  # torch pads the last two dims of a 4-D input
-        return F.pad(x, pad, mode="replicate")
-    return F.pad(x, pad)
+    return F.pad(x, pad, mode=mode) if any(pad) else x
 
 
 def restart_random_draws(model: torch.nn.Module) -> None:
@@ -267,17 +253,13 @@ class DepthEstimator:
             raise ValueError("guidance: a baseline fills the hints, so it needs a hint mode ('g', 'mvg' or 'fmvg'), got 'none'")
         return cls(build_baseline(name), guidance=guidance, device=device, **options)
 
-    def _hints(self, sparse: np.ndarray, intrinsics: np.ndarray, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(hints the network sees, aggregated hints of every view)``, both ``[H,W]`` float32."""
+    def _aggregate(self, sparse: np.ndarray, intrinsics: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+        """Every view's ``sparse [V,H,W]`` in the reference view ``[H,W]`` float32, through the
+        occlusion filter in hint mode ``"fmvg"``."""
         from mvg.hints import aggregate_hints
 
-        mode = self.guidance
-        aggregated = aggregate_hints(
-            sparse, intrinsics, cam_from_world, filter="occlusion" if mode == "fmvg" else None, num_threads=self.num_threads
-        )
-        if mode == "none":
-            return np.zeros_like(sparse[0]), aggregated
-        return (sparse[0] if mode == "g" else aggregated), aggregated
+        filter = "occlusion" if self.guidance == "fmvg" else None
+        return aggregate_hints(sparse, intrinsics, cam_from_world, filter=filter, num_threads=self.num_threads)
 
     def __call__(
         self,
@@ -301,9 +283,14 @@ class DepthEstimator:
         hints = np.zeros((height, width), np.float32)
         found = None
         sparse = None if sparse_depth is None else _sparse_depth(sparse_depth, views, height, width)
-        if sparse is not None and (self.guidance != "none" or depth_range is None):
-            hints, aggregated = self._hints(sparse, k, pose)
+        multi_view = self.guidance in ("mvg", "fmvg")
+        if sparse is not None and (multi_view or depth_range is None):
+            aggregated = self._aggregate(sparse, k, pose)
             found = depth_range_from(aggregated)
+            if multi_view:
+                hints = aggregated
+        if sparse is not None and self.guidance == "g":
+            hints = sparse[0]
         lo, hi = _choose_range(depth_range, found, sparse_given=sparse is not None)
         if self.guidance != "none" and not hints.any():
             log.info("no hint reaches the reference view: the network runs without hints")

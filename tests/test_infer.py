@@ -12,6 +12,7 @@ import torch
 
 from mvg.data.sample import depth_range_from
 from mvg.data.synth import generate_scene, write_scene
+from mvg.hints import aggregate_hints, sample_hints
 from mvg.infer import DepthEstimator
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -76,8 +77,6 @@ def test_equals_the_dataset_pipeline_of_mvg_eval(scene, recommended, tmp_path: P
 
 
 def test_guidance_helps_and_the_range_comes_from_the_hints(scene, recommended) -> None:
-    from mvg.hints import aggregate_hints, sample_hints
-
     sparse = sample_hints(scene.depths, 0.03, seed=1)
     guided = recommended(scene.images, scene.intrinsics, scene.cam_from_world, sparse)
     unguided = recommended(scene.images, scene.intrinsics, scene.cam_from_world, depth_range=guided.depth_range)
@@ -114,8 +113,6 @@ def test_any_image_size_is_padded_and_cropped_back_in_place() -> None:
 
 def test_tensors_in_give_tensors_out_with_the_same_values(scene) -> None:
     estimator = DepthEstimator.from_baseline("bilateral", guidance="mvg", device="cpu")
-    from mvg.hints import sample_hints
-
     sparse = sample_hints(scene.depths, 0.05, seed=2)
     as_numpy = estimator(scene.images, scene.intrinsics, scene.cam_from_world, sparse)
     as_torch = estimator(
@@ -132,8 +129,6 @@ def test_tensors_in_give_tensors_out_with_the_same_values(scene) -> None:
 def test_an_unguided_network_uses_the_sparse_depth_for_its_range_only(scene) -> None:
     estimator = DepthEstimator.from_checkpoint(CHECKPOINTS / "patchmatchnet-dtu.pt", device="cpu")
     assert estimator.guidance == "none"
-    from mvg.hints import sample_hints
-
     sparse = sample_hints(scene.depths, 0.03, seed=3)
     with_hints = estimator(scene.images, scene.intrinsics, scene.cam_from_world, sparse)
     plain = estimator(scene.images, scene.intrinsics, scene.cam_from_world, depth_range=with_hints.depth_range)
@@ -200,7 +195,7 @@ def test_reconstruct_equals_mvg_reconstruct_on_the_same_scene(tmp_path: Path) ->
     and every fused point on the true surface."""
     from mvg.cli import main
     from mvg.data.io import read_cam_file
-    from mvg.fusion import pairs_from_file, read_ply
+    from mvg.fusion import FusionConfig, pairs_from_file, read_ply
 
     scene = generate_scene(5, num_views=5, height=64, width=96)
     root = write_scene(scene, tmp_path / "scene")
@@ -210,8 +205,6 @@ def test_reconstruct_equals_mvg_reconstruct_on_the_same_scene(tmp_path: Path) ->
     assert main(args) == 0
     cams = [read_cam_file(root / "cams" / f"{i:08d}_cam.txt") for i in range(5)]
     estimator = DepthEstimator.from_baseline("interpolation", guidance="g", num_views=3, device="cpu")
-    from mvg.fusion import FusionConfig
-
     result = estimator.reconstruct(
         scene.images, np.stack([c.intrinsics for c in cams]), np.stack([c.cam_from_world for c in cams]), scene.depths,
         sources=pairs_from_file(root / "pair.txt"), fusion=FusionConfig(min_consistent_views=2), progress=False,
