@@ -60,11 +60,17 @@ def test_each_sample_of_a_mixed_batch_gets_its_own_network_to_the_bit() -> None:
     model = _fallback(guided, unguided)
     with torch.no_grad():
         got = model(batch)
-        for b, net in ((0, guided), (1, unguided), (2, guided)):
-            alone = net(select_samples(batch, torch.tensor([b]), 3))
-            assert torch.equal(got["depth"][b], alone["depth"][0])
-            assert torch.equal(got["confidence"][b], alone["confidence"][0])
-            assert torch.equal(got["stage_depths"]["4"][b], alone["stage_depths"]["4"][0])
+        # Each network runs once on its own samples (a batch of 2 and one of 1: torch need not
+        # give a sample the same bits in batches of different sizes, so the reference batches
+        # are the same), and every sample gets its network's outputs.
+        for index, net in (([0, 2], guided), ([1], unguided)):
+            alone = net(select_samples(batch, torch.tensor(index), 3))
+            for k, b in enumerate(index):
+                assert torch.equal(got["depth"][b], alone["depth"][k])
+                assert torch.equal(got["confidence"][b], alone["confidence"][k])
+                assert torch.equal(got["stage_depths"]["4"][b], alone["stage_depths"]["4"][k])
+        # The other network's outputs differ: the routing is seen.
+        assert not torch.equal(got["depth"][1], guided(select_samples(batch, torch.tensor([1]), 3))["depth"][0])
         # Batches of one kind go to one network whole.
         assert torch.equal(model(with_hints(batch, torch.zeros_like(hints)))["depth"], unguided(with_hints(batch, torch.zeros_like(hints)))["depth"])
         no_key = {k: v for k, v in batch.items() if k != "hints"}
