@@ -97,7 +97,7 @@ def result_row(label: str, recon: Path, single: dict, size: tuple[int, int], out
     scale = out_size[0] / size[0]
     intrinsics = single["intrinsics"][0].double().numpy().copy()
     intrinsics[:2] *= scale
-    cam = single["cam_from_world"][0].double().numpy()
+    cam = single["ref_cam_from_world"].double().numpy()
     centre = np.median(points, axis=0) if len(points) else np.zeros(3)
     return [
         (f"{label}: depth", viz.colorize_depth(depth, lo, hi)),

@@ -114,8 +114,9 @@ class ViewDepth:
 
 @dataclass
 class FusedCloud:
-    """The fused point cloud: ``points [N, 3]`` float32 (world), ``colors [N, 3]`` uint8 RGB,
-    ``view_ids [N]`` int64 (the reference view each point came from)."""
+    """The fused point cloud: ``points [N, 3]`` float64 (world: float32 would round georeferenced
+    coordinates, 0.5 m at 5e6 m), ``colors [N, 3]`` uint8 RGB, ``view_ids [N]`` int64 (the
+    reference view each point came from)."""
 
     points: np.ndarray
     colors: np.ndarray
@@ -267,12 +268,12 @@ def fuse_depth_maps(
         keep, fused, _ = fuse_view(ref, sources, config)
         points = depth_to_points(_t(fused)[None], _t(ref.intrinsics)[None], _t(ref.cam_from_world)[None])[0].numpy()
         colors = np.full((*fused.shape, 3), 128, np.uint8) if ref.image is None else ref.image
-        all_points.append(points[keep].astype(np.float32))
+        all_points.append(points[keep])
         all_colors.append(colors[keep])
         all_ids.append(np.full(int(keep.sum()), ref_id, dtype=np.int64))
         log.debug("view %d: %d of %d pixels kept", ref_id, int(keep.sum()), keep.size)
     if not all_points:
-        return FusedCloud(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.int64))
+        return FusedCloud(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0, np.int64))
     cloud = FusedCloud(np.concatenate(all_points), np.concatenate(all_colors), np.concatenate(all_ids))
     if config.prune_radius is not None and len(cloud):
         keep = prune_points(cloud.points, config.prune_radius)
@@ -286,8 +287,8 @@ def views_from_batch(
     """The reference views of a collated batch with their predicted depth, as :class:`ViewDepth`.
 
     Args:
-        batch: a collated sample dict (``images [B,V,3,H,W]``, ``intrinsics``, ``cam_from_world``,
-            ``view_ids [B,V]``).
+        batch: a collated sample dict (``images [B,V,3,H,W]``, ``intrinsics [B,V,3,3]``,
+            ``ref_cam_from_world [B,4,4]`` float64, ``view_ids [B,V]``).
         outputs: ``{"depth": [B,H,W], "confidence": [B,H,W]}``.
 
     Returns:
@@ -306,7 +307,7 @@ def views_from_batch(
                 ViewDepth(
                     depth=depth[b].float().cpu().numpy(),
                     intrinsics=batch["intrinsics"][b][0].double().cpu().numpy(),  # type: ignore[index]
-                    cam_from_world=batch["cam_from_world"][b][0].double().cpu().numpy(),  # type: ignore[index]
+                    cam_from_world=batch["ref_cam_from_world"][b].double().cpu().numpy(),  # type: ignore[index]
                     confidence=outputs["confidence"][b].float().cpu().numpy(),
                     image=to_rgb8(batch["images"][b][0]),  # type: ignore[index]
                 ),
@@ -323,31 +324,33 @@ def pairs_from_file(path: str | Path) -> dict[int, list[int]]:
 
 
 def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
-    """Write a (coloured) point cloud as a binary PLY with trimesh, atomically.
+    """Write a (coloured) point cloud as a binary little-endian PLY, atomically.
+
+    The coordinates are written as doubles (``property double x``), so georeferenced clouds keep
+    their precision (float32, trimesh's choice, steps by 0.5 m at 5e6 m).
 
     Args:
         points: ``[N, 3]``.
         colors: ``[N, 3]`` uint8 RGB, or None.
     """
-    import trimesh
-
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points: expected [N, 3], got shape {list(points.shape)}")
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
     if colors is not None:
         colors = np.asarray(colors)
         if colors.shape != points.shape or colors.dtype != np.uint8:
             raise ValueError(f"colors: expected uint8 {list(points.shape)}, got {colors.dtype} {list(colors.shape)}")
-        rgba = np.concatenate([colors, np.full((len(colors), 1), 255, np.uint8)], axis=1)
-    if len(points) == 0:  # trimesh cannot export an empty cloud: a header with no vertices
-        properties = ["double x", "double y", "double z"]
-        properties += [] if colors is None else ["uchar red", "uchar green", "uchar blue", "uchar alpha"]
-        header = ["ply", "format binary_little_endian 1.0", "element vertex 0"]
-        header += [f"property {p}" for p in properties] + ["end_header", ""]
-        atomic_write_bytes(path, "\n".join(header).encode("ascii"))
-        return
-    cloud = trimesh.PointCloud(points, colors=None if colors is None else rgba)
-    atomic_write_bytes(path, cloud.export(file_type="ply"))
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vertices = np.empty(len(points), dtype=fields)
+    for axis, name in enumerate("xyz"):
+        vertices[name] = points[:, axis]
+    for channel, name in enumerate(("red", "green", "blue") if colors is not None else ()):
+        vertices[name] = colors[:, channel]  # type: ignore[index]
+    types = {"<f8": "double", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}"]
+    header += [f"property {types[kind]} {name}" for name, kind in fields] + ["end_header", ""]
+    atomic_write_bytes(path, "\n".join(header).encode("ascii") + vertices.tobytes())
 
 
 def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:

@@ -310,18 +310,21 @@ class DepthEstimator:
         self, rgb: np.ndarray, k: np.ndarray, pose: np.ndarray, hints: np.ndarray, depth_range: tuple[float, float]
     ) -> dict[str, torch.Tensor]:
         """The collated one-sample batch ``mvg eval`` would build, padded to :data:`PAD_MULTIPLE`:
-        ``images [1,V,3,H',W']``, ``intrinsics [1,V,3,3]``, ``cam_from_world [1,V,4,4]``,
+        ``images [1,V,3,H',W']``, ``intrinsics [1,V,3,3]``, ``cam_from_world [1,V,4,4]`` (in the
+        reference camera's frame), ``ref_cam_from_world [1,4,4]``,
         ``depth_values [1,D]``, ``depth_min [1]``, ``depth_max [1]``, ``hints [1,1,H',W']``."""
-        from mvg.data.sample import depth_hypotheses
+        from mvg.data.sample import depth_hypotheses, poses_from_reference
 
         height, width = rgb.shape[1:3]
         pad_h, pad_w = _round_up(height, PAD_MULTIPLE), _round_up(width, PAD_MULTIPLE)
         lo, hi = depth_range
         images = torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2)))
+        cam_from_ref, ref_cam_from_world = poses_from_reference(pose)
         return {
             "images": _padded(images, pad_h, pad_w, "replicate")[None],
             "intrinsics": torch.from_numpy(k.astype(np.float32))[None],
-            "cam_from_world": torch.from_numpy(pose.astype(np.float32))[None],
+            "cam_from_world": cam_from_ref[None],
+            "ref_cam_from_world": ref_cam_from_world[None],
             "depth_values": depth_hypotheses(lo, hi, self.num_depths)[None],
             "depth_min": torch.tensor([lo], dtype=torch.float32),
             "depth_max": torch.tensor([hi], dtype=torch.float32),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -51,3 +52,11 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+def moved_world(cam_from_world: np.ndarray, offset) -> np.ndarray:
+    """``cam_from_world [..,4,4]`` of the same cameras in a world whose origin is ``offset`` away
+    (world points ``x`` become ``x + offset``): georeferenced coordinates."""
+    to_old = np.eye(4)
+    to_old[:3, 3] = -np.asarray(offset, np.float64)
+    return cam_from_world @ to_old

@@ -128,6 +128,35 @@ def test_reconstruct_writes_depths_and_the_fused_cloud(workspace, tmp_path):
     _check_cloud_metrics(json.loads(metrics_path.read_text()), scene, points)
 
 
+def test_reconstruct_far_from_the_world_origin(tmp_path):
+    """A scene whose cameras lie 5e6 units from the world's origin (georeferenced poses; a float32
+    step there is 0.5 units): ``mvg reconstruct`` gives the cloud of the same scene near the
+    origin, moved by the offset, to the cam files' 12 significant digits (a point whose sources
+    pass the fusion's thresholds differently at that precision averages other depths)."""
+    from conftest import moved_world
+    from mvg.data.io import read_cam_file, write_cam_file
+    from mvg.data.synth import generate_scene, write_scene
+    from mvg.fusion import read_ply
+
+    offset = np.array([4.5e5, 5.0e6, 100.0])
+    scene = generate_scene(5, num_views=4, height=64, width=96)
+    clouds = []
+    for name, shift in (("near", None), ("far", offset)):
+        root = write_scene(scene, tmp_path / name)
+        for path in sorted((root / "cams").glob("*_cam.txt")) if shift is not None else []:
+            cam = read_cam_file(path)
+            write_cam_file(path, moved_world(cam.cam_from_world, shift), cam.intrinsics, cam.depth_min, cam.depth_max)
+        args = ["reconstruct", "--scene", str(root), "--baseline", "interpolation", "--guidance", "g", "--density", "1",
+                "--views", "3", "--min-views", "2", "--device", "cpu", "--out", str(tmp_path / f"{name}-rec")]  # fmt: skip
+        assert main(args) == 0
+        clouds.append(read_ply(tmp_path / f"{name}-rec" / "fused.ply"))
+    (near, near_colours), (far, far_colours) = clouds
+    assert len(far) == len(near) > 1000
+    error = np.abs(far - offset - near).max(axis=1)
+    assert np.mean(error < 1e-4) > 0.999 and error.max() < 0.01
+    np.testing.assert_array_equal(far_colours, near_colours)
+
+
 def test_reconstruct_an_rgbd_sequence(tmp_path):
     """``--layout rgbd``: a generated scene written as a DeepVideoMVS-style sequence (mm depth PNGs,
     camera-to-world poses). Interpolating every pixel of each frame's own depth gives that depth

@@ -11,6 +11,7 @@ import pytest
 import torch
 from torch.utils.data import default_collate
 
+from conftest import moved_world
 from mvg.data import MVSDataset, io, splits, synth
 from mvg.errors import DataError
 
@@ -399,6 +400,47 @@ def test_argument_errors(synth_root, tmp_path):
 # ----------------------------------------------------------------------------- shared data (no depth)
 
 
+def test_poses_from_reference_known_answers_and_errors():
+    from mvg.data.sample import poses_from_reference
+
+    rng = np.random.default_rng(0)
+    rotations = [cv2.Rodrigues(rng.normal(size=3))[0] for _ in range(3)]
+    poses = np.stack([np.block([[r, rng.normal(size=(3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]) for r in rotations])
+    cam_from_ref, ref_cam_from_world = poses_from_reference(poses)
+    assert cam_from_ref.dtype == torch.float32 and ref_cam_from_world.dtype == torch.float64
+    np.testing.assert_array_equal(cam_from_ref[0].numpy(), np.eye(4))
+    np.testing.assert_array_equal(ref_cam_from_world.numpy(), poses[0])
+    # Every view's pose back in the world: the relative pose times the reference's.
+    np.testing.assert_allclose(cam_from_ref.double().numpy() @ poses[0], poses, atol=1e-6)
+    # A point seen by the reference at depth 2 on its axis, in view 1: from the relative pose alone.
+    point = np.linalg.inv(poses[0]) @ np.array([0.0, 0.0, 2.0, 1.0])
+    np.testing.assert_allclose(cam_from_ref[1].double().numpy() @ [0.0, 0.0, 2.0, 1.0], poses[1] @ point, atol=1e-6)
+    with pytest.raises(ValueError, match=r"cam_from_world: expected \[V, 4, 4\]"):
+        poses_from_reference(poses[0])
+
+
+def test_a_far_world_origin_changes_no_sample(oracle_scene, tmp_path):
+    """Georeferenced poses (the world's origin 5e6 units from the cameras, where a float32 step
+    is 0.5): the sample's poses, relative to its reference camera, are those of the same scene
+    near the origin, and its reference pose keeps the far one in float64."""
+    root, scene = oracle_scene
+    offset = (4.5e5, 5.0e6, 100.0)
+    far_root = tmp_path / "far"
+    shutil.copytree(root, far_root)
+    for view in range(len(scene.cam_from_world)):
+        path = far_root / "cams" / f"{view:08d}_cam.txt"
+        cam = io.read_cam_file(path)
+        io.write_cam_file(path, moved_world(cam.cam_from_world, offset), cam.intrinsics, cam.depth_min, cam.depth_max)
+    assert np.abs(moved_world(scene.cam_from_world, offset).astype(np.float32) - moved_world(scene.cam_from_world, offset)).max() > 0.05
+    near, far = (MVSDataset(r, num_views=3, guidance="fmvg", density=0.05)[1] for r in (root, far_root))
+    # Within the cam files' 12 significant digits (1e-5 at 5e6), not float32's 0.5.
+    np.testing.assert_allclose(far["cam_from_world"].numpy(), near["cam_from_world"].numpy(), atol=2e-5)
+    assert (far["hints"] > 0).sum() > 100 and torch.equal(far["hints"] > 0, near["hints"] > 0)
+    np.testing.assert_allclose(far["hints"].numpy(), near["hints"].numpy(), rtol=1e-5)
+    far_pose = io.read_cam_file(far_root / "cams" / f"{int(far['view_ids'][0]):08d}_cam.txt").cam_from_world
+    np.testing.assert_array_equal(far["ref_cam_from_world"].numpy(), far_pose)
+
+
 def test_shared_dtu_and_middlebury_scenes(shared_data):
     dtu = MVSDataset(shared_data("dtu-scan24-subset"), num_views=3, height=96, width=128)
     assert len(dtu) == 13 and dtu.scenes[0].image_path(6).name == "000015.png"  # via view_index.txt
@@ -410,7 +452,7 @@ def test_shared_dtu_and_middlebury_scenes(shared_data):
     mask = cv2.imread(str(shared_data("dtu-scan24-subset") / "mask" / "015.png"), cv2.IMREAD_GRAYSCALE)
     assert mask is not None and sample["images"].shape == (3, 3, 96, 128)
     centre = np.array([-28.5, -13.2, 641.5, 1.0])
-    p = sample["intrinsics"][0].double().numpy() @ (sample["cam_from_world"][0].double().numpy() @ centre)[:3]
+    p = sample["intrinsics"][0].double().numpy() @ (sample["ref_cam_from_world"].numpy() @ centre)[:3]
     u, v = p[0] / p[2], p[1] / p[2]
     assert mask[int(round(v / 0.08)), int(round(u / 0.08))] > 127
     temple = MVSDataset(shared_data("middlebury-mview-templeRing"), num_views=2)

@@ -14,11 +14,17 @@ from mvg.data.datasets import select_sources_by_pose
 from mvg.errors import DataError
 
 
+def _world_poses(sample) -> np.ndarray:
+    """A sample's ``cam_from_world [V,4,4]`` in the sequence's world frame (the sample holds them
+    in its reference camera's frame, and the reference's pose in the world's)."""
+    return sample["cam_from_world"].double().numpy() @ sample["ref_cam_from_world"].numpy()
+
+
 def _reprojection_errors(ref_sample, src_depth, src_intrinsics, src_cam_from_world) -> np.ndarray:
     """Relative differences between the reference depth reprojected into the source and the source depth."""
     depth = ref_sample["depth"].numpy().astype(np.float64)
     K = ref_sample["intrinsics"][0].numpy().astype(np.float64)
-    T = ref_sample["cam_from_world"][0].numpy().astype(np.float64)
+    T = ref_sample["ref_cam_from_world"].numpy()
     rows, cols = np.nonzero(depth > 0)
     rays = np.linalg.inv(K) @ np.stack([cols, rows, np.ones_like(cols)]).astype(np.float64)
     world = np.linalg.inv(T) @ np.vstack([rays * depth[rows, cols], np.ones(rows.size)])
@@ -42,8 +48,8 @@ def _median_errors(pairs_ds, depth_ds, indices):
         src = int(sample["view_ids"][1])
         src_sample = depth_ds[by_ref[src]]
         np.testing.assert_allclose(src_sample["intrinsics"][0].numpy(), sample["intrinsics"][1].numpy())
-        np.testing.assert_allclose(src_sample["cam_from_world"][0].numpy(), sample["cam_from_world"][1].numpy())
-        errors = _reprojection_errors(sample, src_sample["depth"].numpy(), sample["intrinsics"][1].numpy().astype(np.float64), sample["cam_from_world"][1].numpy().astype(np.float64))
+        np.testing.assert_allclose(src_sample["ref_cam_from_world"].numpy(), _world_poses(sample)[1], atol=1e-6)
+        errors = _reprojection_errors(sample, src_sample["depth"].numpy(), sample["intrinsics"][1].numpy().astype(np.float64), _world_poses(sample)[1])
         assert errors.size > 1000
         medians.append(float(np.median(errors)))
     return medians
@@ -124,10 +130,13 @@ def test_small_sequence_round_trip(sequence):
     ds = RGBDSequenceDataset(sequence, poses="world_from_cam", num_views=2, stride=8)
     sample = ds[1]
     np.testing.assert_allclose(sample["depth"].numpy(), 3.0)
-    np.testing.assert_allclose(sample["cam_from_world"][0, 0, 3].item(), -0.1, atol=1e-7)  # inverted pose
+    assert sample["ref_cam_from_world"][0, 3].item() == pytest.approx(-0.1)  # inverted pose
+    # The sample's own poses are in the reference camera's frame: frame 2 is 0.1 further along x.
+    np.testing.assert_array_equal(sample["cam_from_world"][0].numpy(), np.eye(4))
+    np.testing.assert_allclose(sample["cam_from_world"][1, 0, 3].item(), 0.1 if int(sample["view_ids"][1]) == 0 else -0.1, atol=1e-7)
     assert (float(sample["depth_min"]), float(sample["depth_max"])) == pytest.approx((2.7, 3.3))  # +-10 %
     ds2 = RGBDSequenceDataset(sequence, poses="cam_from_world", num_views=2, stride=8, depth_range=(1.0, 5.0))
-    np.testing.assert_allclose(ds2[1]["cam_from_world"][0, 0, 3].item(), 0.1, atol=1e-7)
+    assert ds2[1]["ref_cam_from_world"][0, 3].item() == pytest.approx(0.1)
     assert float(ds2[1]["depth_max"]) == 5.0
 
 

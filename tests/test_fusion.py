@@ -200,6 +200,25 @@ def test_ply_round_trip(tmp_path):
         write_ply(path, pts, colors.astype(np.float32))
 
 
+def test_ply_keeps_georeferenced_coordinates_to_the_bit(tmp_path):
+    """Points 5e6 units from the origin (UTM northings), where a float32 step is 0.5: written as
+    doubles, read back exactly, and readable by trimesh as the same vertices."""
+    import trimesh
+
+    rng = np.random.default_rng(1)
+    pts = np.array([4.5e5, 5.0e6, 100.0]) + rng.normal(size=(50, 3))
+    colors = rng.integers(0, 256, (50, 3), dtype=np.uint8)
+    path = tmp_path / "far.ply"
+    write_ply(path, pts, colors)
+    assert b"property double x\nproperty double y\nproperty double z\nproperty uchar red" in path.read_bytes()[:200]
+    back, back_colors = read_ply(path)
+    np.testing.assert_array_equal(back, pts)
+    np.testing.assert_array_equal(back_colors, colors)
+    np.testing.assert_array_equal(np.asarray(trimesh.load(path, process=False).vertices), pts)
+    write_ply(path, pts)
+    assert read_ply(path)[1] is None and np.array_equal(read_ply(path)[0], pts)
+
+
 @pytest.mark.parametrize("with_colors", [False, True])
 def test_an_empty_cloud_round_trips(tmp_path, with_colors):
     """A fusion that keeps no point (e.g. an untrained network) still writes a valid PLY."""

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import moved_world
 from mvg.data.sample import depth_range_from
 from mvg.data.synth import generate_scene, write_scene
 from mvg.hints import aggregate_hints, sample_hints
@@ -210,9 +211,9 @@ def test_reconstruct_equals_mvg_reconstruct_on_the_same_scene(tmp_path: Path) ->
         sources=pairs_from_file(root / "pair.txt"), fusion=FusionConfig(min_consistent_views=2), progress=False,
     )  # fmt: skip
     points, colours = read_ply(out / "fused.ply")
-    # The command fuses with its batch's float32 cameras, the estimator with the float64 ones given.
+    # Both fuse with the float64 poses; the command's intrinsics are its batch's float32 ones.
     assert result.cloud.points.shape == points.shape
-    np.testing.assert_allclose(result.cloud.points, points, rtol=0, atol=2e-5 * np.abs(points).max())
+    np.testing.assert_allclose(result.cloud.points, points, rtol=0, atol=1e-6 * np.abs(points).max())
     np.testing.assert_array_equal(result.cloud.colors, colours)
     for frame, prediction in result.depths.items():
         valid = scene.depths[frame] > 0
@@ -226,6 +227,28 @@ def test_reconstruct_equals_mvg_reconstruct_on_the_same_scene(tmp_path: Path) ->
         gt = scene.depths[frame][v, u]
         assert (np.abs(cam[2] - gt) <= 0.0101 * gt).all()
     assert len(points) > 0.5 * (scene.depths > 0).sum()
+
+
+def test_a_far_world_origin_changes_no_depth_and_moves_the_cloud(scene, recommended) -> None:
+    """Georeferenced poses, the world's origin 5e6 units from the cameras (a float32 step there is
+    0.5 units, as large as the baselines): the same depth as near the origin, since the network
+    takes the poses relative to the reference camera, composed in float64; and the fused cloud is
+    the same cloud moved by the offset, in float64."""
+    offset = np.array([4.5e5, 5.0e6, 100.0])
+    far_poses = moved_world(scene.cam_from_world, offset)
+    assert np.abs(far_poses.astype(np.float32) - far_poses).max() > 0.05
+    sparse = sample_hints(scene.depths, 0.03, seed=1)
+    near = recommended(scene.images, scene.intrinsics, scene.cam_from_world, sparse)
+    far = recommended(scene.images, scene.intrinsics, far_poses, sparse)
+    np.testing.assert_array_equal(far.hints, near.hints)
+    np.testing.assert_allclose(far.depth, near.depth, rtol=1e-5)
+    assert _err(far.depth, scene.depths[0]) < 0.2
+    interpolation = DepthEstimator.from_baseline("interpolation", guidance="fmvg", num_views=3, device="cpu")
+    clouds = [interpolation.reconstruct(scene.images, scene.intrinsics, poses, sparse, progress=False).cloud
+              for poses in (scene.cam_from_world, far_poses)]  # fmt: skip
+    assert clouds[1].points.dtype == np.float64 and len(clouds[1]) == len(clouds[0]) > 1000
+    np.testing.assert_allclose(clouds[1].points - offset, clouds[0].points, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(clouds[1].colors, clouds[0].colors)
 
 
 def test_reconstruct_picks_sources_by_pose_and_refuses_bad_ones(scene) -> None:

@@ -25,6 +25,10 @@ from mvg.models.ucsnet import stage_uncertainty
 from mvg.modulation import GuidanceConfig, downsample_hints
 
 NAMES = ("mvsnet", "cas_mvsnet", "ucsnet")
+
+# One intra-op thread: faster for these tiny networks, and the short training runs of the
+# overfitting tests then take the same float path whatever the machine's core count.
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 CASCADES = ("cas_mvsnet", "ucsnet")
 DEPTH_MIN, DEPTH_MAX = 1.5, 4.0
 

@@ -286,6 +286,30 @@ def depth_range_from(
     return (lo, hi) if hi > lo else (lo, lo * 1.01 + 1e-6)
 
 
+def poses_from_reference(cam_from_world: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """The poses of a sample's views as the networks take them: in the reference camera's frame.
+
+    Depth from multi-view stereo depends on the views' relative poses alone, but float32 poses in
+    a world frame whose origin is far from the cameras lose them (georeferenced coordinates: a
+    float32 step is 0.5 m at 5e6 m). So the change of frame runs in float64, and only its result,
+    of the size of the baselines, is cast.
+
+    Args:
+        cam_from_world: ``[V,4,4]`` (view 0 the reference), in the scene's world frame.
+
+    Returns:
+        ``(cam_from_ref [V,4,4] float32, ref_cam_from_world [4,4] float64)``: each view's pose in
+        the reference camera's frame (view 0's the identity), and the reference's in the world's,
+        which places the sample's depth in the scene (fusion).
+    """
+    poses = np.asarray(cam_from_world, np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
+        raise ValueError(f"cam_from_world: expected [V, 4, 4] poses, got shape {list(poses.shape)}")
+    cam_from_ref = poses @ np.linalg.inv(poses[0])
+    cam_from_ref[0] = np.eye(4)
+    return torch.from_numpy(cam_from_ref.astype(np.float32)), torch.from_numpy(poses[0].copy())
+
+
 def depth_hypotheses(depth_min: float, depth_max: float, num_depths: int) -> torch.Tensor:
     """``[D]`` float32 planes ``depth_min + i (depth_max - depth_min) / D`` (``depth_max`` excluded)."""
     from mvg.models.common import uniform_hypotheses
@@ -311,8 +335,9 @@ def build_sample(
 ) -> dict[str, Any]:
     """The sample dict of ``views`` (view 0 = reference) at ``height x width`` (None: native, cropped to ``stride``).
 
-    Returns a dict with ``images [V,3,H,W]``, ``intrinsics [V,3,3]``, ``cam_from_world [V,4,4]``,
-    ``depth [H,W]``, ``mask [H,W]``, ``depth_values [D]``, ``depth_min``, ``depth_max``,
+    Returns a dict with ``images [V,3,H,W]``, ``intrinsics [V,3,3]``, ``cam_from_world [V,4,4]``
+    (in the reference camera's frame, float32) and ``ref_cam_from_world [4,4]`` (the reference's
+    pose in the scene, float64; see :func:`poses_from_reference`), ``depth [H,W]``, ``mask [H,W]``, ``depth_values [D]``, ``depth_min``, ``depth_max``,
     ``hints [1,H,W]``, ``stages``, ``view_ids [V]`` and ``scene`` (see docs/architecture.md).
     """
     native_h, native_w = check_same_size(views)
@@ -335,10 +360,12 @@ def build_sample(
     threads = 1 if get_worker_info() is not None else None
     hint_map = make_hints(views, transform, depths, intrinsics, cam_from_world, hints.for_sample(hint_rng), hint_seed, threads)
     stages = stage_pyramid(intrinsics.astype(np.float32), ref_depth)
+    cam_from_ref, ref_cam_from_world = poses_from_reference(cam_from_world)
     return {
         "images": torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))),
         "intrinsics": torch.from_numpy(intrinsics.astype(np.float32)),
-        "cam_from_world": torch.from_numpy(cam_from_world.astype(np.float32)),
+        "cam_from_world": cam_from_ref,
+        "ref_cam_from_world": ref_cam_from_world,
         "depth": torch.from_numpy(ref_depth),
         "mask": torch.from_numpy(ref_depth > 0),
         "depth_values": depth_hypotheses(depth_min, depth_max, num_depths),
@@ -366,5 +393,6 @@ __all__ = [
     "check_same_size",
     "depth_hypotheses",
     "depth_range_from",
+    "poses_from_reference",
     "make_hints",
 ]
