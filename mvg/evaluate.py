@@ -228,6 +228,16 @@ def to_device(value: Any, device: torch.device) -> Any:
     return value
 
 
+def restart_random_draws(model: torch.nn.Module) -> None:
+    """Restart, from its seed, the generator of every submodule of ``model`` that draws random
+    samples at inference (PatchmatchNet's ``eval_init="random"``, as upstream): the depth of a
+    batch then depends on its input alone, not on the batches before it."""
+    for module in model.modules():
+        reseed = getattr(module, "reseed", None)
+        if callable(reseed):
+            reseed()
+
+
 def predict(
     model: torch.nn.Module,
     loader: Any,
@@ -237,7 +247,10 @@ def predict(
     progress: bool = True,
     desc: str = "predict",
 ) -> Iterator[tuple[Mapping[str, Any], dict[str, torch.Tensor]]]:
-    """Run ``model`` in eval mode on every batch of ``loader``.
+    """Run ``model`` in eval mode on every batch of ``loader``, each from the start of the model's
+    random draws (:func:`restart_random_draws`), so a batch's depth does not depend on the
+    batches before it (an evaluation with ``--limit``, or split across processes, gives the same
+    depth for the same sample).
 
     Yields:
         ``(batch, outputs)`` with the batch as loaded (on the CPU) and ``outputs["depth"]``,
@@ -250,6 +263,7 @@ def predict(
     use_amp = amp and device.type == "cuda"
     with torch.inference_mode():
         for batch in track(loader, desc=desc, unit="batch", enabled=progress):
+            restart_random_draws(model)
             with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
                 outputs = model(to_device(batch, device))
             yield batch, {
@@ -365,6 +379,7 @@ __all__ = [
     "format_table",
     "image_metrics",
     "predict",
+    "restart_random_draws",
     "save_prediction",
     "to_device",
 ]

@@ -39,6 +39,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from mvg.evaluate import restart_random_draws
 from mvg.hints import _to_numpy
 
 log = logging.getLogger(__name__)
@@ -160,16 +161,6 @@ def _padded(x: torch.Tensor, height: int, width: int, mode: str) -> torch.Tensor
     """``x [..,h,w]`` padded on the right and bottom to ``height x width``."""
     pad = (0, width - x.shape[-1], 0, height - x.shape[-2])
     return F.pad(x, pad, mode=mode) if any(pad) else x
-
-
-def restart_random_draws(model: torch.nn.Module) -> None:
-    """Restart, from its seed, the generator of every submodule of ``model`` that draws random
-    samples at inference (PatchmatchNet's ``eval_init="random"``, as upstream): the depth of a
-    call then depends on its input alone, not on the calls before it."""
-    for module in model.modules():
-        reseed = getattr(module, "reseed", None)
-        if callable(reseed):
-            reseed()
 
 
 def _round_up(n: int, multiple: int) -> int:
@@ -295,7 +286,6 @@ class DepthEstimator:
         if self.guidance != "none" and not hints.any():
             log.info("no hint reaches the reference view: the network runs without hints")
         batch = self._batch(rgb, k, pose, hints, (lo, hi))
-        restart_random_draws(self.model)
         _, outputs = next(predict(self.model, [batch], device=self.device, amp=self.amp, progress=False))
         out = {name: outputs[name][0, :height, :width].contiguous() for name in ("depth", "confidence")}
         out["hints"] = torch.from_numpy(np.ascontiguousarray(hints))

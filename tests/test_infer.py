@@ -55,14 +55,12 @@ def test_equals_the_dataset_pipeline_of_mvg_eval(scene, recommended, tmp_path: P
     from mvg.data import MVSDataset
     from mvg.data.io import read_cam_file
     from mvg.evaluate import predict
-    from mvg.infer import restart_random_draws
 
     root = write_scene(scene, tmp_path / "scene")
     dataset = MVSDataset(root, guidance="fmvg", density=1.0, num_views=4)
     sample = dataset[0]
     ids = sample["view_ids"].tolist()
     cams = [read_cam_file(root / "cams" / f"{i:08d}_cam.txt") for i in ids]
-    restart_random_draws(recommended.model)  # as a freshly loaded network
     _, expected = next(predict(recommended.model, [default_collate([sample])], progress=False))
 
     result = recommended(
@@ -75,6 +73,27 @@ def test_equals_the_dataset_pipeline_of_mvg_eval(scene, recommended, tmp_path: P
     np.testing.assert_array_equal(result.hints, sample["hints"][0].numpy())
     np.testing.assert_array_equal(result.depth, expected["depth"][0].numpy())
     np.testing.assert_array_equal(result.confidence, expected["confidence"][0].numpy())
+
+
+def test_predict_restarts_the_random_draws_for_every_batch(scene, tmp_path: Path) -> None:
+    """A PatchmatchNet that draws its initial samples at inference (``eval_init="random"``, as
+    upstream): a batch's depth is the same evaluated alone or after others (``--limit``, sharded
+    evaluation), and the draws do matter (two calls without a restart differ)."""
+    from torch.utils.data import default_collate
+
+    from mvg.data import MVSDataset
+    from mvg.evaluate import predict
+    from mvg.models import build_model
+
+    dataset = MVSDataset(write_scene(scene, tmp_path / "scene"), guidance="fmvg", num_views=3, num_depths=16)
+    batches = [default_collate([dataset[i]]) for i in range(3)]
+    model = build_model("patchmatchnet", guided=True, eval_init="random").eval()
+    after_others = [out["depth"] for _, out in predict(model, batches, progress=False)]
+    alone = next(predict(model, batches[2:], progress=False))[1]["depth"]
+    assert torch.equal(after_others[2], alone)
+    with torch.no_grad():
+        first, second = model(batches[2])["depth"], model(batches[2])["depth"]
+    assert not torch.equal(first, second)
 
 
 def test_guidance_helps_and_the_range_comes_from_the_hints(scene, recommended) -> None:
