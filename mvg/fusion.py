@@ -336,20 +336,18 @@ def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = 
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points: expected [N, 3], got shape {list(points.shape)}")
-    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    columns = [(name, "<f8", points[:, axis]) for axis, name in enumerate("xyz")]
     if colors is not None:
         colors = np.asarray(colors)
         if colors.shape != points.shape or colors.dtype != np.uint8:
             raise ValueError(f"colors: expected uint8 {list(points.shape)}, got {colors.dtype} {list(colors.shape)}")
-        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    vertices = np.empty(len(points), dtype=fields)
-    for axis, name in enumerate("xyz"):
-        vertices[name] = points[:, axis]
-    for channel, name in enumerate(("red", "green", "blue") if colors is not None else ()):
-        vertices[name] = colors[:, channel]  # type: ignore[index]
+        columns += [(name, "u1", colors[:, channel]) for channel, name in enumerate(("red", "green", "blue"))]
+    vertices = np.empty(len(points), dtype=[(name, kind) for name, kind, _ in columns])
+    for name, _, values in columns:
+        vertices[name] = values
     types = {"<f8": "double", "u1": "uchar"}
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}"]
-    header += [f"property {types[kind]} {name}" for name, kind in fields] + ["end_header", ""]
+    header += [f"property {types[kind]} {name}" for name, kind, _ in columns] + ["end_header", ""]
     atomic_write_bytes(path, "\n".join(header).encode("ascii") + vertices.tobytes())
 
 

@@ -336,9 +336,10 @@ def build_sample(
     """The sample dict of ``views`` (view 0 = reference) at ``height x width`` (None: native, cropped to ``stride``).
 
     Returns a dict with ``images [V,3,H,W]``, ``intrinsics [V,3,3]``, ``cam_from_world [V,4,4]``
-    (in the reference camera's frame, float32) and ``ref_cam_from_world [4,4]`` (the reference's
-    pose in the scene, float64; see :func:`poses_from_reference`), ``depth [H,W]``, ``mask [H,W]``, ``depth_values [D]``, ``depth_min``, ``depth_max``,
-    ``hints [1,H,W]``, ``stages``, ``view_ids [V]`` and ``scene`` (see docs/architecture.md).
+    (in the reference camera's frame, float32), ``ref_cam_from_world [4,4]`` (the reference's
+    pose in the scene, float64; see :func:`poses_from_reference`), ``depth [H,W]``, ``mask [H,W]``,
+    ``depth_values [D]``, ``depth_min``, ``depth_max``, ``hints [1,H,W]``, ``stages``,
+    ``view_ids [V]`` and ``scene`` (see docs/architecture.md).
     """
     native_h, native_w = check_same_size(views)
     transform = fit_transform(native_h, native_w, height, width, stride)
