@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 
 from mvg.fsutil import atomic_write_bytes
-from mvg.geometry import MIN_DEPTH, depth_to_points, invert_rigid, project_points
+from mvg.geometry import MIN_DEPTH, depth_to_points, invert_pose, project_points
 
 log = logging.getLogger(__name__)
 
@@ -179,7 +179,7 @@ def check_geometric_consistency(
     sampled = _sample_bilinear(src_depth, uv_src[0])  # [H, W]
     # 3. source point -> world -> reference pixel.
     src_cam = _pixels_to_camera(uv_src[0], sampled, src_k)  # [H, W, 3]
-    world_from_src = invert_rigid(src_e)
+    world_from_src = invert_pose(src_e)
     back_world = src_cam @ world_from_src[:3, :3].T + world_from_src[:3, 3]
     uv_back, z_back = project_points(back_world[None], ref_k[None], ref_e[None])
     uv_back, z_back = uv_back[0], z_back[0]

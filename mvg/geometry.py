@@ -71,6 +71,23 @@ def invert_rigid(transform: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def invert_pose(transform: torch.Tensor) -> torch.Tensor:
+    """Inverse of poses ``[..., 4, 4]`` as given: ``[R^-1, -R^-1 t]``.
+
+    Poses are rigid only to their files' precision (the HoloLens poses' rotations are off by
+    4e-6), and :func:`invert_rigid`'s ``R^T t`` is then off by that times ``|t|``: metres for a
+    world origin far from the cameras (georeferenced poses, ``|t|`` ~ 5e6 m). Whatever maps
+    camera points back into the world (fusion, :func:`depth_to_points`) uses this inverse.
+    """
+    _check_tail(transform, "transform", (4, 4))
+    rot_inv = torch.linalg.inv(transform[..., :3, :3])
+    out = torch.zeros_like(transform)
+    out[..., :3, :3] = rot_inv
+    out[..., :3, 3:4] = -(rot_inv @ transform[..., :3, 3:4])
+    out[..., 3, 3] = 1
+    return out
+
+
 def relative_pose(dst_cam_from_world: torch.Tensor, src_cam_from_world: torch.Tensor) -> torch.Tensor:
     """``dst_from_src = dst_cam_from_world @ inverse(src_cam_from_world)``, both ``[..., 4, 4]``."""
     return dst_cam_from_world @ invert_rigid(src_cam_from_world)
@@ -108,7 +125,7 @@ def depth_to_points(
     rays = torch.linalg.inv(intrinsics) @ pixel_grid(height, width, dtype=depth.dtype, device=depth.device)
     points = rays * depth.reshape(batch, 1, -1)  # [B, 3, HW]
     if cam_from_world is not None:
-        world_from_cam = invert_rigid(cam_from_world)
+        world_from_cam = invert_pose(cam_from_world)
         points = world_from_cam[:, :3, :3] @ points + world_from_cam[:, :3, 3:4]
     return points.transpose(1, 2).reshape(batch, height, width, 3)
 
@@ -209,6 +226,7 @@ __all__ = [
     "MIN_DEPTH",
     "crop_intrinsics",
     "depth_to_points",
+    "invert_pose",
     "invert_rigid",
     "pixel_grid",
     "project_points",

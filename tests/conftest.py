@@ -60,3 +60,11 @@ def moved_world(cam_from_world: np.ndarray, offset) -> np.ndarray:
     to_old = np.eye(4)
     to_old[:3, 3] = -np.asarray(offset, np.float64)
     return cam_from_world @ to_old
+
+
+def skewed(cam_from_world: np.ndarray, amount: float = 4e-6) -> np.ndarray:
+    """``cam_from_world [..,4,4]`` with rotations scaled by ``1 + amount``: rigid only to the
+    precision of real pose files (the HoloLens poses' rotations are off by 4e-6)."""
+    out = np.array(cam_from_world, np.float64)
+    out[..., :3, :3] *= 1.0 + amount
+    return out

@@ -123,7 +123,7 @@ def sample(depth: np.ndarray, density: float, seed: int, pattern: str = "uniform
 
 def _relative(k_ref, e_ref, k_src, e_src):
     """``A, b, centre`` with ``[X,Y,Z] = A [x,y,1] d + b`` (source pixel -> reference)."""
-    r_rel = e_ref[:3, :3] @ e_src[:3, :3].T
+    r_rel = e_ref[:3, :3] @ np.linalg.inv(e_src[:3, :3])  # not .T: poses are rigid only to ~1e-6
     t_rel = e_ref[:3, 3] - r_rel @ e_src[:3, 3]
     a = k_ref @ r_rel @ np.linalg.inv(k_src)
     return a, k_ref @ t_rel, t_rel

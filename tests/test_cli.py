@@ -133,7 +133,7 @@ def test_reconstruct_far_from_the_world_origin(tmp_path):
     step there is 0.5 units): ``mvg reconstruct`` gives the cloud of the same scene near the
     origin, moved by the offset, to the cam files' 12 significant digits (a point whose sources
     pass the fusion's thresholds differently at that precision averages other depths)."""
-    from conftest import moved_world
+    from conftest import moved_world, skewed
     from mvg.data.io import read_cam_file, write_cam_file
     from mvg.data.synth import generate_scene, write_scene
     from mvg.fusion import read_ply
@@ -143,9 +143,10 @@ def test_reconstruct_far_from_the_world_origin(tmp_path):
     clouds = []
     for name, shift in (("near", None), ("far", offset)):
         root = write_scene(scene, tmp_path / name)
-        for path in sorted((root / "cams").glob("*_cam.txt")) if shift is not None else []:
+        for path in sorted((root / "cams").glob("*_cam.txt")):  # rotations off by 4e-6, as real files give them
             cam = read_cam_file(path)
-            write_cam_file(path, moved_world(cam.cam_from_world, shift), cam.intrinsics, cam.depth_min, cam.depth_max)
+            pose = skewed(cam.cam_from_world) if shift is None else moved_world(skewed(cam.cam_from_world), shift)
+            write_cam_file(path, pose, cam.intrinsics, cam.depth_min, cam.depth_max)
         args = ["reconstruct", "--scene", str(root), "--baseline", "interpolation", "--guidance", "g", "--density", "1",
                 "--views", "3", "--min-views", "2", "--device", "cpu", "--out", str(tmp_path / f"{name}-rec")]  # fmt: skip
         assert main(args) == 0

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import moved_world
+from conftest import moved_world, skewed
 from mvg.data.sample import depth_range_from
 from mvg.data.synth import generate_scene, write_scene
 from mvg.hints import aggregate_hints, sample_hints
@@ -250,21 +250,24 @@ def test_reconstruct_equals_mvg_reconstruct_on_the_same_scene(tmp_path: Path) ->
 
 def test_a_far_world_origin_changes_no_depth_and_moves_the_cloud(scene, recommended) -> None:
     """Georeferenced poses, the world's origin 5e6 units from the cameras (a float32 step there is
-    0.5 units, as large as the baselines): the same depth as near the origin, since the network
-    takes the poses relative to the reference camera, composed in float64; and the fused cloud is
-    the same cloud moved by the offset, in float64."""
+    0.5 units, as large as the baselines): the same hints and depth as near the origin, since the
+    core and the network take the poses relative to the reference camera, composed in float64 with
+    the poses' own inverse; and the fused cloud is the same cloud moved by the offset, in float64."""
     offset = np.array([4.5e5, 5.0e6, 100.0])
-    far_poses = moved_world(scene.cam_from_world, offset)
+    # Rotations off by 4e-6, as real pose files give them: R^T in place of R^-1 would move a
+    # point by that times the translation (20 units here).
+    near_poses = skewed(scene.cam_from_world)
+    far_poses = moved_world(near_poses, offset)
     assert np.abs(far_poses.astype(np.float32) - far_poses).max() > 0.05
     sparse = sample_hints(scene.depths, 0.03, seed=1)
-    near = recommended(scene.images, scene.intrinsics, scene.cam_from_world, sparse)
+    near = recommended(scene.images, scene.intrinsics, near_poses, sparse)
     far = recommended(scene.images, scene.intrinsics, far_poses, sparse)
     np.testing.assert_array_equal(far.hints, near.hints)
     np.testing.assert_allclose(far.depth, near.depth, rtol=1e-5)
     assert _err(far.depth, scene.depths[0]) < 0.2
     interpolation = DepthEstimator.from_baseline("interpolation", guidance="fmvg", num_views=3, device="cpu")
     clouds = [interpolation.reconstruct(scene.images, scene.intrinsics, poses, sparse, progress=False).cloud
-              for poses in (scene.cam_from_world, far_poses)]  # fmt: skip
+              for poses in (near_poses, far_poses)]  # fmt: skip
     assert clouds[1].points.dtype == np.float64 and len(clouds[1]) == len(clouds[0]) > 1000
     np.testing.assert_allclose(clouds[1].points - offset, clouds[0].points, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(clouds[1].colors, clouds[0].colors)

@@ -140,8 +140,16 @@ pub struct Projector {
 impl Projector {
     /// The mapping from camera `src` to camera `reference`.
     pub fn new(reference: &Camera, src: &Camera) -> Self {
-        // ref_from_src = ref_from_world * (src_from_world)^-1, with the rigid inverse [R^T, -R^T t].
-        let r_rel = reference.rotation * src.rotation.transpose();
+        // ref_from_src = ref_from_world * (src_from_world)^-1 = [R_ref R^-1, t_ref - R_ref R^-1 t].
+        // R^-1, not R^T: poses are rigid only to the validation's tolerance (a pose file with 6
+        // decimals is off by 1e-6), and R^T t would then be off by that times |t|, which a world
+        // origin far from the cameras (georeferenced poses, |t| ~ 5e6 m) makes metres. R passed
+        // the rigidity check, so it is invertible; the fallback is never taken.
+        let src_rotation_inv = src
+            .rotation
+            .try_inverse()
+            .unwrap_or_else(|| src.rotation.transpose());
+        let r_rel = reference.rotation * src_rotation_inv;
         let t_rel = reference.translation - r_rel * src.translation;
         let a = reference.k * r_rel * src.k_inv;
         let b = reference.k * t_rel;
@@ -295,6 +303,72 @@ mod tests {
             );
             x += 0.123_456_789;
         }
+    }
+
+    /// A world origin 5e6 units from the cameras, with rotations off by 4e-6 (as the HoloLens
+    /// poses are, within the rigidity tolerance): a point lands where the poses as given take
+    /// it, and where it lands with the world near the origin.
+    #[test]
+    fn a_far_world_origin_with_slightly_skewed_rotations_maps_points_as_given() {
+        let k = [500., 0., 320., 0., 500., 240., 0., 0., 1.];
+        let (angle, skew) = (0.2f64, 1.0 + 4e-6);
+        let (c, s) = (angle.cos(), angle.sin());
+        // Reference: identity; source: turned about y and moved 0.5 along x, rotation scaled.
+        let near = [
+            eye4(),
+            [
+                c * skew,
+                0.,
+                s * skew,
+                -0.5,
+                0.,
+                skew,
+                0.,
+                0.,
+                -s * skew,
+                0.,
+                c * skew,
+                0.1,
+                0.,
+                0.,
+                0.,
+                1.,
+            ],
+        ];
+        // The same cameras in a world whose origin is `offset` away: t' = t - R offset.
+        let offset = [4.5e5, 5.0e6, 100.0];
+        let far: Vec<[f64; 16]> = near
+            .iter()
+            .map(|m| {
+                let mut f = *m;
+                for row in 0..3 {
+                    f[4 * row + 3] -= (0..3).map(|j| m[4 * row + j] * offset[j]).sum::<f64>();
+                }
+                f
+            })
+            .collect();
+        let project = |poses: &[[f64; 16]]| {
+            let cams = cameras_from_slices(&[k, k].concat(), &poses.concat(), 1, 2).unwrap();
+            let [x, y, z] = Projector::new(&cams[0], &cams[1]).apply(100.0, 200.0, 3.0);
+            (x / z, y / z, z)
+        };
+        let (u, v, z) = project(&near);
+        // As given: source camera point -> world through the general inverse -> reference.
+        let src = nalgebra::Matrix4::from_row_slice(&near[1]);
+        let kk = Matrix3::from_row_slice(&k);
+        let ray = kk.try_inverse().unwrap() * Vector3::new(100.0, 200.0, 1.0) * 3.0;
+        let world =
+            src.try_inverse().unwrap() * nalgebra::Vector4::new(ray[0], ray[1], ray[2], 1.0);
+        let want = kk * Vector3::new(world[0], world[1], world[2]);
+        assert!((u - want[0] / want[2]).abs() < 1e-9 && (v - want[1] / want[2]).abs() < 1e-9);
+        assert!((z - want[2]).abs() < 1e-12);
+        let (uf, vf, zf) = project(&far);
+        // R^T in place of R^-1 would move it by about 4e-6 * 5e6 = 20 units.
+        assert!(
+            (uf - u).abs() < 1e-3 && (vf - v).abs() < 1e-3,
+            "{uf} {u} {vf} {v}"
+        );
+        assert!((zf - z).abs() < 1e-6, "{zf} {z}");
     }
 
     #[test]
