@@ -120,6 +120,33 @@ def _to_numpy(x: Any, name: str, dtype: type | None) -> np.ndarray:
     return np.ascontiguousarray(arr, dtype=dtype)
 
 
+#: Float rounding of the poses, as a fraction of the cameras' spread, above which
+#: :func:`_camera_matrices` warns (float32 poses 5e6 units from the origin round in steps of 0.5).
+POSE_ROUNDING_WARNING = 1e-4
+
+
+def _camera_matrices(x: Any, name: str) -> np.ndarray:
+    """``x`` as float64 (also :mod:`mvg.infer`'s conversion of cameras). Poses (``[..,4,4]``) that
+    came in a narrower float type and lie so far from the world's origin that its rounding is a
+    visible part of the cameras' spread (georeferenced coordinates in float32) get a warning: the
+    precision is lost before mvg sees them."""
+    given = _to_numpy(x, name, None)
+    arr = np.ascontiguousarray(given, dtype=np.float64)
+    narrow = np.issubdtype(given.dtype, np.floating) and given.dtype.itemsize < 8
+    if narrow and arr.ndim >= 3 and arr.shape[-2:] == (4, 4) and np.isfinite(arr).all():
+        translation = arr[..., :3, 3]
+        centres = -np.einsum("...ji,...j->...i", arr[..., :3, :3], translation).reshape(-1, 3)
+        spread = float(np.ptp(centres, axis=0).max())
+        step = float(np.abs(translation).max() * np.finfo(given.dtype).eps)
+        if spread > 0 and step > POSE_ROUNDING_WARNING * spread:
+            logger.warning(
+                "%s: %s poses with translations up to %.3g are rounded in steps of %.2g, with the "
+                "cameras %.2g apart; pass float64 poses (coordinates far from the origin lose their "
+                "precision in float32)", name, given.dtype, float(np.abs(translation).max()), step, spread,
+            )
+    return arr
+
+
 def _torch_dtype(name: str) -> Any:
     return getattr(sys.modules["torch"], name)
 
@@ -257,7 +284,7 @@ def _cameras(
     x: Any, name: str, lead: tuple[int, ...], size: int, what: str
 ) -> np.ndarray:
     """Camera matrices ``[*lead, size, size]`` as float64 ``[B, V, size, size]``."""
-    arr = _to_numpy(x, name, np.float64)
+    arr = _camera_matrices(x, name)
     expected = (*lead, size, size)
     if arr.shape != expected:
         raise ValueError(
@@ -643,7 +670,7 @@ def points_to_hints(
     if not fits or k.shape[-2:] != (3, 3) or 0 in lead[-1:]:
         want = f"[{cloud.shape[0]}, V, 3, 3] for [B, N, 3] points" if batched else "[3, 3] or [V, 3, 3] for [N, 3] points"
         raise ValueError(f"intrinsics: expected pixel intrinsics {want}, got shape {_shape_str(k.shape)}")
-    poses = _to_numpy(cam_from_world, "cam_from_world", np.float64)
+    poses = _camera_matrices(cam_from_world, "cam_from_world")
     if poses.shape != (*lead, 4, 4):
         raise ValueError(
             f"cam_from_world: expected world-to-camera poses of shape {_shape_str((*lead, 4, 4))}, got {_shape_str(poses.shape)}"

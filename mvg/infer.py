@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 
 from mvg.evaluate import restart_random_draws
-from mvg.hints import _to_numpy
+from mvg.hints import _camera_matrices, _to_numpy
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +110,7 @@ def _images(images: Any) -> np.ndarray:
 
 
 def _cameras(x: Any, name: str, views: int, size: int) -> np.ndarray:
-    arr = _to_numpy(x, name, np.float64)
+    arr = _camera_matrices(x, name)
     if arr.shape != (views, size, size):
         raise ValueError(f"{name}: expected shape [{views}, {size}, {size}] (one per image), got {list(arr.shape)}")
     if not np.isfinite(arr).all():

@@ -131,7 +131,7 @@ def test_small_sequence_round_trip(sequence):
     sample = ds[1]
     np.testing.assert_allclose(sample["depth"].numpy(), 3.0)
     assert sample["ref_cam_from_world"][0, 3].item() == pytest.approx(-0.1)  # inverted pose
-    # The sample's own poses are in the reference camera's frame: frame 2 is 0.1 further along x.
+    # The sample's own poses are in the reference camera's frame: its source sits 0.1 along x.
     np.testing.assert_array_equal(sample["cam_from_world"][0].numpy(), np.eye(4))
     np.testing.assert_allclose(sample["cam_from_world"][1, 0, 3].item(), 0.1 if int(sample["view_ids"][1]) == 0 else -0.1, atol=1e-7)
     assert (float(sample["depth_min"]), float(sample["depth_max"])) == pytest.approx((2.7, 3.3))  # +-10 %

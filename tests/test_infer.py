@@ -273,6 +273,24 @@ def test_a_far_world_origin_changes_no_depth_and_moves_the_cloud(scene, recommen
     np.testing.assert_array_equal(clouds[1].colors, clouds[0].colors)
 
 
+def test_float32_poses_far_from_the_origin_get_a_warning(scene, caplog) -> None:
+    """Float32 poses 5e6 units from the origin were rounded (steps of 0.5) before mvg saw them: the
+    hint functions and the estimator say so and ask for float64; float64 ones, and float32 ones
+    near the origin, pass quietly."""
+    far = moved_world(scene.cam_from_world, [4.5e5, 5.0e6, 100.0])
+    sparse = sample_hints(scene.depths, 0.03, seed=1)
+    interpolation = DepthEstimator.from_baseline("interpolation", guidance="g", num_views=4, device="cpu")
+    for poses, warned in ((far, False), (scene.cam_from_world.astype(np.float32), False), (far.astype(np.float32), True)):
+        for run in (lambda: aggregate_hints(sparse, scene.intrinsics, poses),
+                    lambda: interpolation(scene.images, scene.intrinsics, torch.from_numpy(poses), sparse)):  # fmt: skip
+            caplog.clear()
+            with caplog.at_level("WARNING", logger="mvg.hints"):
+                run()
+            messages = [r.getMessage() for r in caplog.records if "cam_from_world: float32 poses" in r.getMessage()]
+            assert len(messages) == int(warned), (poses.dtype, messages)
+            assert not warned or "pass float64 poses" in messages[0]
+
+
 def test_reconstruct_picks_sources_by_pose_and_refuses_bad_ones(scene) -> None:
     from mvg.data.datasets import rank_sources_by_pose
 
