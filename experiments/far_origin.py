@@ -1,10 +1,13 @@
 """Georeferenced poses: the in-memory estimator on the HoloLens test keyframes (540x360, 4 views,
 3 % fmvg hints) with the poses as recorded and with the world's origin moved ``--offset`` away (a
-UTM easting and northing by default), which must not change the depth.
+UTM easting and northing by default), which must not change the depth: the recommended model, the
+upstream DTU PatchmatchNet weights (unguided; the hints set the depth range) and interpolating the
+hints.
 
 The HoloLens rotations are rigid only to 4e-6, so this checks both the float32 poses of the
 networks (a float32 step is 0.5 m at 5e6 m) and the inverses of slightly skewed rotations (``R^T t``
-is off by 4e-6 |t|). Prints ``err_rel_0.02_nonhint`` of both and the largest depth difference.
+is off by 4e-6 |t|). Prints each method's ``err_rel_0.02_nonhint`` both ways and the largest depth
+difference.
 
     python experiments/far_origin.py [--limit 5] [--step 5] [--offset 4.5e5,5e6,100] [--threads 2]
 """
@@ -38,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     import torch
 
-    from mvg.hints import sample_hints
+    from mvg.hints import aggregate_hints, sample_hints
     from mvg.infer import DepthEstimator
 
     offset = np.array([float(v) for v in args.offset.split(",")])
@@ -46,9 +49,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--offset: expected three numbers x,y,z")
     torch.set_num_threads(args.threads)
     dataset = test_part()
-    estimator = DepthEstimator.from_checkpoint(device="cpu")
-    counts = {"as recorded": [0, 0], "moved": [0, 0]}
-    largest = 0.0
+    checkpoints = Path(__file__).resolve().parents[1] / "checkpoints"
+    estimators = {
+        "recommended": DepthEstimator.from_checkpoint(device="cpu"),
+        "upstream DTU PatchmatchNet": DepthEstimator.from_checkpoint(checkpoints / "patchmatchnet-dtu.pt", num_views=4, device="cpu"),
+        "interpolation": DepthEstimator.from_baseline("interpolation", guidance="fmvg", num_views=4, device="cpu"),
+    }
+    counts = {(m, w): [0, 0] for m in estimators for w in ("as recorded", "moved")}
+    largest = dict.fromkeys(estimators, 0.0)
     picks = list(range(0, len(dataset.samples), args.step))[: args.limit]
     for index in picks:
         sample = dataset.samples[index]
@@ -58,18 +66,21 @@ def main(argv: list[str] | None = None) -> int:
         images = np.stack([v.image for v in views])
         intrinsics = np.stack([v.intrinsics for v in views])
         poses = np.stack([v.cam_from_world for v in views])
-        depth = {}
-        for name, cams in (("as recorded", poses), ("moved", moved(poses, offset))):
-            result = estimator(images, intrinsics, cams, sparse)
-            depth[name] = result.depth
-            bad, counted = err_nonhint(result.depth, depths[0], result.hints, np.ones(depths[0].shape, bool))
-            counts[name][0] += bad
-            counts[name][1] += counted
-        largest = max(largest, float(np.abs(depth["moved"] - depth["as recorded"]).max()))
-    print(f"{len(picks)} HoloLens test keyframes, origin moved by {offset.tolist()} m:")
-    for name, (bad, counted) in counts.items():
-        print(f"  {name:12s} err_rel_0.02_nonhint {bad / max(counted, 1):.4f}")
-    print(f"  largest depth difference {largest:.4g} m")
+        hints = aggregate_hints(sparse, intrinsics, poses, filter="occlusion")  # the pixels not scored, for every method
+        for method, estimator in estimators.items():
+            depth = {}
+            for world, cams in (("as recorded", poses), ("moved", moved(poses, offset))):
+                result = estimator(images, intrinsics, cams, sparse)
+                depth[world] = result.depth
+                bad, counted = err_nonhint(result.depth, depths[0], hints, np.ones(depths[0].shape, bool))
+                counts[method, world][0] += bad
+                counts[method, world][1] += counted
+            largest[method] = max(largest[method], float(np.abs(depth["moved"] - depth["as recorded"]).max()))
+    print(f"{len(picks)} HoloLens test keyframes, origin moved by {offset.tolist()} m; err_rel_0.02_nonhint:")
+    print(f"  {'method':28s} {'as recorded':>12s} {'moved':>8s} {'largest depth change (m)':>26s}")
+    for method in estimators:
+        rates = [counts[method, w][0] / max(counts[method, w][1], 1) for w in ("as recorded", "moved")]
+        print(f"  {method:28s} {rates[0]:12.4f} {rates[1]:8.4f} {largest[method]:26.3g}")
     return 0
 
 
