@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import numbers
 import sys
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -120,30 +121,41 @@ def _to_numpy(x: Any, name: str, dtype: type | None) -> np.ndarray:
     return np.ascontiguousarray(arr, dtype=dtype)
 
 
-#: Float rounding of the poses, as a fraction of the cameras' spread, above which
-#: :func:`_camera_matrices` warns (float32 poses 5e6 units from the origin round in steps of 0.5).
+#: Float rounding of poses or world points, as a fraction of the cameras' (points') spread, above
+#: which they get a warning (float32 coordinates 5e6 units from the origin round in steps of 0.5).
 POSE_ROUNDING_WARNING = 1e-4
 
 
+def _warn_if_rounded(name: str, given: np.ndarray, extent: Callable[[], tuple[float, float]]) -> None:
+    """Warn when ``given`` came in a float type narrower than float64 whose rounding at its
+    largest magnitude is a visible part of its spread (``extent() -> (magnitude, spread)``, only
+    computed for narrow types): the precision was lost before mvg saw it."""
+    if not (np.issubdtype(given.dtype, np.floating) and given.dtype.itemsize < 8):
+        return
+    magnitude, spread = extent()
+    step = magnitude * float(np.finfo(given.dtype).eps)
+    if spread > 0 and step > POSE_ROUNDING_WARNING * spread:
+        logger.warning(
+            "%s: %s values up to %.3g are rounded in steps of %.2g, with a spread of %.2g; pass "
+            "float64 (coordinates far from the origin lose their precision in float32)",
+            name, given.dtype, magnitude, step, spread,
+        )
+
+
 def _camera_matrices(x: Any, name: str) -> np.ndarray:
-    """``x`` as float64 (also :mod:`mvg.infer`'s conversion of cameras). Poses (``[..,4,4]``) that
-    came in a narrower float type and lie so far from the world's origin that its rounding is a
-    visible part of the cameras' spread (georeferenced coordinates in float32) get a warning: the
-    precision is lost before mvg sees them."""
+    """``x`` as float64 (also :mod:`mvg.infer`'s conversion of cameras); poses (``[..,4,4]``) that
+    came in a narrower float type far from the world's origin get :func:`_warn_if_rounded`'s
+    warning, with the camera centres' spread."""
     given = _to_numpy(x, name, None)
     arr = np.ascontiguousarray(given, dtype=np.float64)
-    narrow = np.issubdtype(given.dtype, np.floating) and given.dtype.itemsize < 8
-    if narrow and arr.ndim >= 3 and arr.shape[-2:] == (4, 4) and np.isfinite(arr).all():
-        translation = arr[..., :3, 3]
-        centres = -np.einsum("...ji,...j->...i", arr[..., :3, :3], translation).reshape(-1, 3)
-        spread = float(np.ptp(centres, axis=0).max())
-        step = float(np.abs(translation).max() * np.finfo(given.dtype).eps)
-        if spread > 0 and step > POSE_ROUNDING_WARNING * spread:
-            logger.warning(
-                "%s: %s poses with translations up to %.3g are rounded in steps of %.2g, with the "
-                "cameras %.2g apart; pass float64 poses (coordinates far from the origin lose their "
-                "precision in float32)", name, given.dtype, float(np.abs(translation).max()), step, spread,
-            )
+    if arr.ndim >= 3 and arr.shape[-2:] == (4, 4) and np.isfinite(arr).all():
+
+        def extent() -> tuple[float, float]:
+            translation = arr[..., :3, 3]
+            centres = -np.einsum("...ji,...j->...i", arr[..., :3, :3], translation).reshape(-1, 3)
+            return float(np.abs(translation).max()), float(np.ptp(centres, axis=0).max())
+
+        _warn_if_rounded(name, given, extent)
     return arr
 
 
@@ -660,9 +672,16 @@ def points_to_hints(
         raise ValueError(f"size: expected (height, width), got {size!r}")
     height = _check_count("size", size[0], "(height, width) of positive integers")
     width = _check_count("size", size[1], "(height, width) of positive integers")
-    cloud = _to_numpy(points, "points", np.float64)
+    given = _to_numpy(points, "points", None)
+    cloud = np.ascontiguousarray(given, dtype=np.float64)
     if cloud.ndim not in (2, 3) or cloud.shape[-1] != 3:
         raise ValueError(f"points: expected [N, 3] or [B, N, 3] world coordinates, got shape {_shape_str(cloud.shape)}")
+
+    def extent() -> tuple[float, float]:
+        finite = cloud[np.isfinite(cloud).all(axis=-1)]
+        return (float(np.abs(finite).max()), float(np.ptp(finite, axis=0).max())) if len(finite) else (0.0, 0.0)
+
+    _warn_if_rounded("points", given, extent)
     batched = cloud.ndim == 3
     k = _to_numpy(intrinsics, "intrinsics", np.float64)
     lead = k.shape[:-2]  # (), (V,) or (B, V)

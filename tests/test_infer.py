@@ -274,9 +274,9 @@ def test_a_far_world_origin_changes_no_depth_and_moves_the_cloud(scene, recommen
 
 
 def test_float32_poses_far_from_the_origin_get_a_warning(scene, caplog) -> None:
-    """Float32 poses 5e6 units from the origin were rounded (steps of 0.5) before mvg saw them: the
-    hint functions and the estimator say so and ask for float64; float64 ones, and float32 ones
-    near the origin, pass quietly."""
+    """Float32 poses (or world points) 5e6 units from the origin were rounded (steps of 0.5) before
+    mvg saw them: the hint functions and the estimator say so and ask for float64; float64 ones,
+    and float32 ones near the origin, pass quietly."""
     far = moved_world(scene.cam_from_world, [4.5e5, 5.0e6, 100.0])
     sparse = sample_hints(scene.depths, 0.03, seed=1)
     interpolation = DepthEstimator.from_baseline("interpolation", guidance="g", num_views=4, device="cpu")
@@ -286,9 +286,18 @@ def test_float32_poses_far_from_the_origin_get_a_warning(scene, caplog) -> None:
             caplog.clear()
             with caplog.at_level("WARNING", logger="mvg.hints"):
                 run()
-            messages = [r.getMessage() for r in caplog.records if "cam_from_world: float32 poses" in r.getMessage()]
+            messages = [r.getMessage() for r in caplog.records if "cam_from_world: float32 values" in r.getMessage()]
             assert len(messages) == int(warned), (poses.dtype, messages)
-            assert not warned or "pass float64 poses" in messages[0]
+            assert not warned or "pass float64" in messages[0]
+    # World points (a LiDAR scan) in float32 there: the same warning, naming them.
+    from mvg.hints import points_to_hints
+
+    points = np.array([4.5e5, 5.0e6, 100.0]) + np.random.default_rng(0).normal(size=(200, 3))
+    for dtype, warned in ((np.float64, False), (np.float32, True)):
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="mvg.hints"):
+            points_to_hints(points.astype(dtype), scene.intrinsics, far, (64, 96))
+        assert sum("points: float32 values" in r.getMessage() for r in caplog.records) == int(warned)
 
 
 def test_reconstruct_picks_sources_by_pose_and_refuses_bad_ones(scene) -> None:
