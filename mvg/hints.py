@@ -148,9 +148,11 @@ def _camera_matrices(x: Any, name: str) -> np.ndarray:
     warning, with the camera centres' spread."""
     given = _to_numpy(x, name, None)
     arr = np.ascontiguousarray(given, dtype=np.float64)
-    if arr.ndim >= 3 and arr.shape[-2:] == (4, 4) and np.isfinite(arr).all():
+    if arr.ndim >= 3 and arr.shape[-2:] == (4, 4):
 
         def extent() -> tuple[float, float]:
+            if not np.isfinite(arr).all():
+                return 0.0, 0.0  # refused later, with the camera named
             translation = arr[..., :3, 3]
             centres = -np.einsum("...ji,...j->...i", arr[..., :3, :3], translation).reshape(-1, 3)
             return float(np.abs(translation).max()), float(np.ptp(centres, axis=0).max())
