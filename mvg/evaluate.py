@@ -217,9 +217,18 @@ def format_comparison(columns: Mapping[str, Mapping[str, float]], *, suffix: str
     return "\n".join(lines)
 
 
+def holds_float64(device: torch.device) -> bool:
+    """Whether tensors of ``device`` can be float64 (Apple's ``mps`` cannot)."""
+    return torch.device(device).type != "mps"
+
+
 def to_device(value: Any, device: torch.device) -> Any:
-    """``value`` (a tensor, or a dict/list of them, as collated) moved to ``device``."""
+    """``value`` (a tensor, or a dict/list of them, as collated) moved to ``device``; float64
+    tensors (a batch's ``ref_cam_from_world``, which fusion reads on the CPU) stay where they
+    are on a device without float64, rather than being rounded."""
     if isinstance(value, torch.Tensor):
+        if value.dtype == torch.float64 and not holds_float64(device):
+            return value
         return value.to(device, non_blocking=True)
     if isinstance(value, Mapping):
         return {k: to_device(v, device) for k, v in value.items()}

@@ -131,8 +131,8 @@ def test_reconstruct_writes_depths_and_the_fused_cloud(workspace, tmp_path):
 def test_reconstruct_far_from_the_world_origin(tmp_path):
     """A scene whose cameras lie 5e6 units from the world's origin (georeferenced poses; a float32
     step there is 0.5 units): ``mvg reconstruct`` gives the cloud of the same scene near the
-    origin, moved by the offset, to the cam files' 12 significant digits (a point whose sources
-    pass the fusion's thresholds differently at that precision averages other depths)."""
+    origin, moved by the offset (measured: 2.4e-8 at most; cam files keep every float64 digit,
+    where 12 significant digits left points up to 0.01 off)."""
     from conftest import moved_world, skewed
     from mvg.data.io import read_cam_file, write_cam_file
     from mvg.data.synth import generate_scene, write_scene
@@ -154,7 +154,7 @@ def test_reconstruct_far_from_the_world_origin(tmp_path):
     (near, near_colours), (far, far_colours) = clouds
     assert len(far) == len(near) > 1000
     error = np.abs(far - offset - near).max(axis=1)
-    assert np.mean(error < 1e-4) > 0.999 and error.max() < 0.01
+    assert error.max() < 1e-6
     np.testing.assert_array_equal(far_colours, near_colours)
 
 

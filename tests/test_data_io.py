@@ -29,14 +29,20 @@ K = np.array([[500.0, 0.0, 319.5], [0.0, 510.0, 239.5], [0.0, 0.0, 1.0]])
 # ----------------------------------------------------------------------------- cam files
 
 
-def test_cam_file_round_trip(tmp_path):
+@pytest.mark.parametrize("offset", [0.0, 5.0e6], ids=["near", "georeferenced"])
+def test_cam_file_round_trip_is_exact(tmp_path, offset):
+    """Every number reads back as the float64 written, also for a pose 5e6 m from the world's
+    origin (12 significant digits would move it by up to 1e-5 m) and depths with many digits."""
     pose = _rigid(np.random.default_rng(0))
-    io.write_cam_file(tmp_path / "c.txt", pose, K, 425.0, 935.0, depth_num=192)
+    pose[:3, 3] -= pose[:3, :3] @ np.array([offset / 11, offset, offset / 3])
+    intrinsics = K + np.random.default_rng(1).uniform(0, 1e-3, (3, 3)) * np.array([[1, 1, 1], [0, 1, 1], [0, 0, 0]])
+    depth_min, depth_max = 0.1 + 1e-13, 935.0 / 3
+    io.write_cam_file(tmp_path / "c.txt", pose, intrinsics, depth_min, depth_max, depth_num=192)
     cam = io.read_cam_file(tmp_path / "c.txt")
-    np.testing.assert_allclose(cam.cam_from_world, pose, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(cam.intrinsics, K, rtol=1e-11)
-    assert cam.depth_min == pytest.approx(425.0) and cam.depth_max == pytest.approx(935.0)
-    assert cam.depth_num == 192 and cam.depth_interval == pytest.approx(510.0 / 191)
+    np.testing.assert_array_equal(cam.cam_from_world, pose)
+    np.testing.assert_array_equal(cam.intrinsics, intrinsics)
+    assert (cam.depth_min, cam.depth_max, cam.depth_num) == (depth_min, depth_max, 192)
+    assert cam.depth_interval == (depth_max - depth_min) / 191
 
 
 def _cam_text(depth_line: str) -> str:

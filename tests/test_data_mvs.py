@@ -433,10 +433,10 @@ def test_a_far_world_origin_changes_no_sample(oracle_scene, tmp_path):
         io.write_cam_file(path, moved_world(cam.cam_from_world, offset), cam.intrinsics, cam.depth_min, cam.depth_max)
     assert np.abs(moved_world(scene.cam_from_world, offset).astype(np.float32) - moved_world(scene.cam_from_world, offset)).max() > 0.05
     near, far = (MVSDataset(r, num_views=3, guidance="fmvg", density=0.05)[1] for r in (root, far_root))
-    # Within the cam files' 12 significant digits (1e-5 at 5e6), not float32's 0.5.
-    np.testing.assert_allclose(far["cam_from_world"].numpy(), near["cam_from_world"].numpy(), atol=2e-5)
+    # To a float32 step (measured 2.4e-7; cam files keep every float64 digit), not float32's 0.5 at 5e6.
+    np.testing.assert_allclose(far["cam_from_world"].numpy(), near["cam_from_world"].numpy(), rtol=0, atol=1e-6)
     assert (far["hints"] > 0).sum() > 100 and torch.equal(far["hints"] > 0, near["hints"] > 0)
-    np.testing.assert_allclose(far["hints"].numpy(), near["hints"].numpy(), rtol=1e-5)
+    np.testing.assert_allclose(far["hints"].numpy(), near["hints"].numpy(), rtol=1e-6)
     far_pose = io.read_cam_file(far_root / "cams" / f"{int(far['view_ids'][0]):08d}_cam.txt").cam_from_world
     np.testing.assert_array_equal(far["ref_cam_from_world"].numpy(), far_pose)
 

@@ -96,6 +96,21 @@ def test_predict_restarts_the_random_draws_for_every_batch(scene, tmp_path: Path
     assert not torch.equal(first, second)
 
 
+def test_batches_keep_float64_poses_off_a_device_without_float64() -> None:
+    """``to_device`` moves a batch's tensors, but leaves its float64 ones (``ref_cam_from_world``,
+    read by fusion on the CPU) where they are for Apple's ``mps``, which has no float64 (nothing is
+    moved there: the batch holds only float64 tensors, so this runs on any machine)."""
+    from mvg.evaluate import holds_float64, to_device
+
+    pose = torch.eye(4, dtype=torch.float64)[None] * 5.0e6
+    moved = to_device({"ref_cam_from_world": pose, "views": [pose]}, torch.device("mps"))
+    assert moved["ref_cam_from_world"] is pose and moved["views"][0] is pose
+    assert not holds_float64(torch.device("mps")) and holds_float64(torch.device("cuda")) and holds_float64("cpu")
+    on_meta = to_device({"ref_cam_from_world": pose, "images": torch.zeros(2)}, torch.device("meta"))
+    assert on_meta["ref_cam_from_world"].device.type == "meta" and on_meta["ref_cam_from_world"].dtype == torch.float64
+    assert on_meta["images"].device.type == "meta"
+
+
 def test_guidance_helps_and_the_range_comes_from_the_hints(scene, recommended) -> None:
     sparse = sample_hints(scene.depths, 0.03, seed=1)
     guided = recommended(scene.images, scene.intrinsics, scene.cam_from_world, sparse)

@@ -188,6 +188,12 @@ def read_cam_file(path: str | Path) -> CamFile:
     return CamFile(cam_from_world, intrinsics, dmin, dmax, interval, num)
 
 
+def _exact_numbers(values) -> str:
+    """``values`` as the shortest decimals that read back to the same float64 (``repr``): a pose
+    5e6 m from the origin keeps its 1e-10 m steps, where 12 significant digits would keep 1e-5 m."""
+    return " ".join(repr(float(v)) for v in values)
+
+
 def write_cam_file(
     path: str | Path,
     cam_from_world: np.ndarray,
@@ -197,7 +203,9 @@ def write_cam_file(
     *,
     depth_num: int = MVSNET_DEPTH_NUM,
 ) -> None:
-    """Write an MVSNet cam file with the 4-number depth line ``min interval num max``.
+    """Write an MVSNet cam file with the 4-number depth line ``min interval num max``. Every number
+    is written so that :func:`read_cam_file` reads back the same float64 (georeferenced poses
+    keep their precision).
 
     Args:
         cam_from_world: ``[4,4]`` world to camera.
@@ -217,10 +225,10 @@ def write_cam_file(
         raise ValueError(f"depth_num: expected >= 2, got {depth_num}")
     interval = (depth_max - depth_min) / (depth_num - 1)
     lines = ["extrinsic"]
-    lines += [" ".join(f"{v:.12g}" for v in row) for row in cam_from_world]
+    lines += [_exact_numbers(row) for row in cam_from_world]
     lines += ["", "intrinsic"]
-    lines += [" ".join(f"{v:.12g}" for v in row) for row in intrinsics]
-    lines += ["", f"{depth_min:.9g} {interval:.9g} {depth_num} {depth_max:.9g}", ""]
+    lines += [_exact_numbers(row) for row in intrinsics]
+    lines += ["", f"{_exact_numbers([depth_min, interval])} {depth_num} {_exact_numbers([depth_max])}", ""]
     atomic_write_text(path, "\n".join(lines))
 
 
