@@ -220,13 +220,21 @@ used to choose the fill's settings (cached batches, scratch numpy fill): 0.1 % 0
 interpolation 0.291 (0.75x), 0.5 % 0.081 vs 0.128 (0.64x), lines 0.053 vs 0.071 (0.74x), noisy
 0.049 vs 0.130 (0.37x). On the synthetic scenes it wins everywhere too (0.5 % 0.112 vs 0.163,
 0.69x; 3 % 0.047 vs 0.066; noisy 0.072 vs 0.128), and without hints it is the DTU network (0.184,
-ICL-NUIM 0.432). On ICL-NUIM (exact depth, noise-free rendered images) it beats interpolation (0.5 %
+ICL-NUIM 0.432). On ICL-NUIM (exact depth, sharp rendered images) it beats interpolation (0.5 %
 0.110 vs 0.126, 0.87x; 3 % 0.054 vs 0.059) but *not* its own colour-only fill on the raw hints
-(0.106, 0.047): the settings were chosen on HoloLens frames, whose noisy images gain from 5x5 colour
+(0.106, 0.047): the settings were chosen on HoloLens frames, whose images gain from 5x5 colour
 means and a wider reach (`spatial` 0.5), and on ICL-NUIM's sharp images both cost 4-7 % (chosen by
 the worst ratio over ICL-NUIM samples 10-19 and the 8 HoloLens frames instead: spatial 0.4, 3x3
 means, guide 0.05, ICL-NUIM 0.5 % 0.77x there, but HoloLens 0.1 % 0.81x and lines 0.81x on the
-held-out frames, so the recommended model keeps the HoloLens choice). The blend head is untrained (w = 0.998, it takes the prior); a head trained 900 steps on
+held-out frames, so the recommended model keeps the HoloLens choice). Two per-frame choices between the
+HoloLens setting and ICL-NUIM's (1x1 colours, spatial 0.4, guide 0.07) were measured and not kept
+(session 11, the first 8 HoloLens frames at 0.1 %, 0.5 % and lines, ICL-NUIM samples 10-19 at 0.5 %;
+scratch scripts): an image-noise estimate (Immerkær's Laplacian one) does not separate the two sets
+(HoloLens 0.43-1.58, ICL-NUIM 1.04-1.16 grey levels of 255), so it is not noise that differs; and a
+two-fold cross-validation on each frame's own hints picks the better setting on all 10 ICL-NUIM
+samples (1x1: 0.081 vs 0.088) but on HoloLens only on 5 of 8 frames at 0.1 % and at 0.5 % and 1 of 8
+on scan lines (the sensor hints it validates against are themselves noisy), so that the chosen fills
+lose to the fixed 5x5 setting there (0.5 %: 0.132 vs 0.131). The blend head is untrained (w = 0.998, it takes the prior); a head trained 900 steps on
 the plane prior (session 8) did not beat its prior."""
 
 
