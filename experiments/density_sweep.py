@@ -207,7 +207,7 @@ image (5x5 means) and by similarity in *the network's own depth* (`bilateral_mvs
 Non-hint pixels: 0.1 % 0.245 against interpolation's 0.326 (0.75x), 0.5 % 0.097 vs 0.151 (0.64x),
 1 % 0.063 vs 0.106, 3 % 0.032 vs 0.058, 10 % 0.016 vs 0.031, sensor-like hints (3 %, 1 % noise, 5 %
 outliers) 0.059 vs 0.141 (0.42x), scan lines 0.062 vs 0.087 (0.71x), and without hints the DTU
-network to the bit (0.839). Indoor RGB-D scenes are mostly planes, which plane fits reproduce and a
+network to the bit (0.840). Indoor RGB-D scenes are mostly planes, which plane fits reproduce and a
 Delaunay interpolation cuts across; depth edges mostly follow colour edges, and the colour weights
 keep the fits from averaging across them (`bilateral`, colour alone on the raw hints: 0.272, 0.110,
 0.069, 0.033, 0.016, lines 0.068); where two surfaces share a colour, the network's depth still

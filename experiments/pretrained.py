@@ -139,7 +139,7 @@ ORDER = ("interpolation", DTU, "pt-patchmatchnet-fmvg", "pt-patchmatchnet-rand",
 NOTE = """\
 HoloLens test part at its native 352x512 (25 keyframes, 3 sources), fmvg hints, seed 0;
 synthetic: the 256x320 test scenes (18 images). The upstream DTU-trained PatchmatchNet, imported
-(`checkpoints/patchmatchnet-dtu.pt`), is the best unguided network the project has: 0.839 on
+(`checkpoints/patchmatchnet-dtu.pt`), is the best unguided network the project has: 0.840 on
 HoloLens against 0.902 for our `patchmatchnet-none.pt`, and 0.184 against 0.919 on the synthetic
 scenes. Fine-tuned from it with guidance (80 synthetic + 100 HoloLens steps, Adam 1e-4;
 `checkpoints/patchmatchnet-fmvg-dtu.pt`, `-robust.pt`), 3 % fmvg hints: 0.467 / 0.503 on HoloLens,
