@@ -1,0 +1,74 @@
+"""Every network runs on a device it was not written for, with no tensor made on a fixed device.
+
+No GPU is needed: PyTorch's ``meta`` device computes shapes only, and an operation that mixes a
+``meta`` tensor with a CPU tensor (one created without ``device=``, say) raises, as mixing a CUDA
+tensor with a CPU one does. The networks' input checks read values (``bool(...)``), which a meta
+tensor has none of; here a shim answers False ("nothing is wrong") and the test checks that these
+are the only values read. (The losses pick valid pixels by value, so training backpropagates a
+sum of every output instead.)"""
+
+from __future__ import annotations
+
+import traceback
+from typing import Any
+
+import pytest
+import torch
+
+from mvg.evaluate import to_device
+from test_models_variance import build, make_batch
+
+META = torch.device("meta")
+NETWORKS = ("mvsnet", "cas_mvsnet", "ucsnet", "d2hc_rmvsnet", "patchmatchnet")
+
+
+@pytest.fixture
+def value_reads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """``bool()`` of a meta tensor answers False, ``float()`` 0.0; the ``file:function`` of each
+    such read is listed."""
+    reads: list[str] = []
+
+    def shim(plain: Any, answer: Any) -> Any:
+        def read(self: torch.Tensor) -> Any:
+            if self.device.type != "meta":
+                return plain(self)
+            frames = [f for f in traceback.extract_stack() if "/mvg/" in f.filename.replace(chr(92), "/")]
+            reads.append(f"{frames[-1].filename.replace(chr(92), '/').split('/mvg/')[-1]}:{frames[-1].name}")
+            return answer
+
+        return read
+
+    monkeypatch.setattr(torch.Tensor, "__bool__", shim(torch.Tensor.__bool__, False))
+    monkeypatch.setattr(torch.Tensor, "__float__", shim(torch.Tensor.__float__, 0.0))
+    return reads
+
+
+def _backward(model: torch.nn.Module, batch: dict[str, Any], name: str) -> dict[str, torch.device]:
+    """Backpropagate the sum of every output of ``model`` on ``batch``; ``{parameter name: its
+    gradient's device}`` for the parameters that received one. PatchmatchNet trains on random
+    samples, and torch has no random generator on meta, so it runs in evaluation mode (centred
+    samples, its default at inference)."""
+    out = (model.eval() if name == "patchmatchnet" else model.train())(batch)
+    outputs = [out["depth"], out["confidence"], *out["stage_depths"].values()]
+    sum(o.sum() for o in outputs).backward()
+    return {n: p.grad.device for n, p in model.named_parameters() if p.grad is not None}
+
+
+@pytest.mark.parametrize("guided", [False, True], ids=["unguided", "guided"])
+@pytest.mark.parametrize("name", NETWORKS)
+def test_training_and_inference_stay_on_the_batch_device(name: str, guided: bool, value_reads: list[str]) -> None:
+    batch = make_batch(1, height=32, width=48, num_depths=16, hint_density=0.08)
+    # The same parameters receive gradients as on the CPU, and theirs are on meta.
+    cpu = _backward(build(name, guided=guided), batch, name)
+    model = build(name, guided=guided).to(META)
+    batch = to_device(batch, META)
+    on_meta = _backward(model, batch, name)
+    assert on_meta.keys() == cpu.keys() and len(cpu) > 0.9 * len(list(model.parameters()))
+    assert all(device == META for device in on_meta.values())
+    with torch.no_grad():
+        out = model.eval()(batch)
+    assert out["depth"].shape == out["confidence"].shape == (1, 32, 48)
+    assert out["depth"].device == META and out["confidence"].device == META
+    # The reads are the input checks (depth range, hypotheses) and nothing per pixel.
+    checks = {"models/patchmatchnet.py:forward", "models/d2hc_rmvsnet.py:_hypotheses"}
+    assert set(value_reads) <= checks, value_reads
