@@ -105,6 +105,10 @@ def test_write_cam_file_rejects_bad_arguments(tmp_path):
         io.write_cam_file(tmp_path / "c.txt", np.eye(3), K, 1.0, 2.0)
     with pytest.raises(ValueError, match="depth_min, depth_max"):
         io.write_cam_file(tmp_path / "c.txt", np.eye(4), K, 2.0, 1.0)
+    with pytest.raises(ValueError, match="cam_from_world: expected finite values"):
+        io.write_cam_file(tmp_path / "c.txt", np.diag([1.0, 1.0, np.nan, 1.0]), K, 1.0, 2.0)
+    with pytest.raises(ValueError, match="intrinsics: expected finite values"):
+        io.write_cam_file(tmp_path / "c.txt", np.eye(4), np.where(K == K.max(), np.inf, K), 1.0, 2.0)
     assert not (tmp_path / "c.txt").exists()
 
 

@@ -219,6 +219,9 @@ def write_cam_file(
         raise ValueError(f"cam_from_world: expected shape [4, 4], got {list(cam_from_world.shape)}")
     if intrinsics.shape != (3, 3):
         raise ValueError(f"intrinsics: expected shape [3, 3], got {list(intrinsics.shape)}")
+    for name, matrix in (("cam_from_world", cam_from_world), ("intrinsics", intrinsics)):
+        if not np.all(np.isfinite(matrix)):
+            raise ValueError(f"{name}: expected finite values, got {matrix.tolist()}")
     if not (np.isfinite(depth_min) and np.isfinite(depth_max) and 0 < depth_min < depth_max):
         raise ValueError(f"depth_min, depth_max: expected 0 < depth_min < depth_max, got {depth_min}, {depth_max}")
     if depth_num < 2:
