@@ -17,7 +17,8 @@ aggregation + full filter on 2 threads. The calls are timed in rounds (one of ea
 so all of a scene's numbers come from the same stretch of machine load (printed, with the load
 average); each is the median over the rounds, and each ratio the median of the per-round
 ratios. Targets: (aggregation + filter) / aggregation alone <= 2 on every scene (issue 3), and
-on the consistent scene at 512x640 aggregation + filter within 3x of the copy (issue 2).
+on the consistent scene at 512x640 aggregation + filter within 3x of the copy (issue 2; also
+printed for the angle test alone, the filter issue 2 specified, before the surface test).
 
     python bench/hints.py [--repeat 20] [--sizes 512x640,1200x1600]
         [--scenes consistent,disagreeing,hololens,icl-nuim] [--no-reference]
@@ -204,9 +205,10 @@ def make_scene(name: str, size: tuple[int, int] | None):
 
 
 def run_scene(name: str, hints, k, e, repeat: int, reference: bool,
-              baseline=None) -> tuple[float, float]:
-    """Prints one scene's table; returns ((agg+filter)/agg, (agg+filter)/copy), both medians of
-    per-round ratios, one thread. ``baseline``: another core module timed alongside."""
+              baseline=None) -> tuple[float, float, float]:
+    """Prints one scene's table; returns ((agg+filter)/agg, (agg+filter)/copy, (agg+angle
+    test)/copy), medians of per-round ratios, one thread. ``baseline``: another core module timed
+    alongside."""
     h, w = hints.shape[-2:]
     dst = np.empty_like(hints)
 
@@ -265,7 +267,8 @@ def run_scene(name: str, hints, k, e, repeat: int, reference: bool,
     ratio = float(np.median(full / agg))
     print(f"  target (aggregation + filter) / aggregation <= 2: {ratio:.2f}x "
           + ("met" if ratio <= 2.0 else "MISSED"))
-    return ratio, float(np.median(full / copy))
+    angle = np.array(times["aggregation + angle test"])
+    return ratio, float(np.median(full / copy)), float(np.median(angle / copy))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -293,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
             if isinstance(made, str):
                 print(f"\n{name}: {made}")
                 continue
-            ratio, to_copy = run_scene(name, *made, repeat=args.repeat,
+            ratio, to_copy, angle_to_copy = run_scene(name, *made, repeat=args.repeat,
                                        reference=name == "consistent" and not args.no_reference,
                                        baseline=baseline)
             label = f"{name} {made[0].shape[-1]}x{made[0].shape[-2]}"
@@ -301,6 +304,9 @@ def main(argv: list[str] | None = None) -> int:
             if name == "consistent" and size == (512, 640):
                 hit = to_copy <= 3.0
                 results.append((f"{label}: aggregation + filter / copy <= 3 (issue 2)", to_copy, hit))
+                # Issue 2 set it for its filter, the angle test (the surface test came later).
+                results.append((f"{label}:   with the angle test alone (issue 2's filter)", angle_to_copy,
+                                angle_to_copy <= 3.0))
     print("\nsummary (one thread):")
     for label, ratio, hit in results:
         print(f"  {label:60s} {ratio:5.2f}x " + ("met" if hit else "MISSED"))
