@@ -142,7 +142,7 @@ synthetic: the 256x320 test scenes (18 images). The upstream DTU-trained Patchma
 (`checkpoints/patchmatchnet-dtu.pt`), is the best unguided network the project has: 0.840 on
 HoloLens against 0.902 for our `patchmatchnet-none.pt`, and 0.184 against 0.919 on the synthetic
 scenes. Fine-tuned from it with guidance (80 synthetic + 100 HoloLens steps, Adam 1e-4;
-`checkpoints/patchmatchnet-fmvg-dtu.pt`, `-robust.pt`), 3 % fmvg hints: 0.467 / 0.503 on HoloLens,
+`checkpoints/patchmatchnet-fmvg-dtu.pt`, `-robust.pt`), 3 % fmvg hints: 0.468 / 0.503 on HoloLens,
 0.157 / 0.158 synthetic. That is a clear guidance gain over the same network unguided, but on
 HoloLens it is behind our from-scratch `patchmatchnet-fmvg.pt` (0.411, trained 600 + 200 steps)
 and far behind interpolation of the same hints (0.055; 0.059 synthetic). PatchmatchNet gains least
