@@ -217,7 +217,7 @@ def format_comparison(columns: Mapping[str, Mapping[str, float]], *, suffix: str
     return "\n".join(lines)
 
 
-def holds_float64(device: torch.device) -> bool:
+def holds_float64(device: torch.device | str) -> bool:
     """Whether tensors of ``device`` can be float64 (Apple's ``mps`` cannot)."""
     return torch.device(device).type != "mps"
 

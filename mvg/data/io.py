@@ -29,7 +29,7 @@ import json
 import logging
 import math
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -188,7 +188,7 @@ def read_cam_file(path: str | Path) -> CamFile:
     return CamFile(cam_from_world, intrinsics, dmin, dmax, interval, num)
 
 
-def _exact_numbers(values) -> str:
+def _exact_numbers(values: Iterable[float]) -> str:
     """``values`` as the shortest decimals that read back to the same float64 (``repr``): a pose
     5e6 m from the origin keeps its 1e-10 m steps, where 12 significant digits would keep 1e-5 m."""
     return " ".join(repr(float(v)) for v in values)
