@@ -1,4 +1,5 @@
-"""Every network runs on a device it was not written for, with no tensor made on a fixed device.
+"""Every network (the five MVS networks and GuideNet) runs on a device it was not written for, with
+no tensor made on a fixed device.
 
 No GPU is needed: PyTorch's ``meta`` device computes shapes only, and an operation that mixes a
 ``meta`` tensor with a CPU tensor (one created without ``device=``, say) raises, as mixing a CUDA
@@ -19,7 +20,7 @@ from mvg.evaluate import to_device
 from test_models_variance import build, make_batch
 
 META = torch.device("meta")
-NETWORKS = ("mvsnet", "cas_mvsnet", "ucsnet", "d2hc_rmvsnet", "patchmatchnet")
+NETWORKS = ("mvsnet", "cas_mvsnet", "ucsnet", "d2hc_rmvsnet", "patchmatchnet", "guidenet")
 
 
 @pytest.fixture
@@ -70,5 +71,5 @@ def test_training_and_inference_stay_on_the_batch_device(name: str, guided: bool
     assert out["depth"].shape == out["confidence"].shape == (1, 32, 48)
     assert out["depth"].device == META and out["confidence"].device == META
     # The reads are the input checks (depth range, hypotheses) and nothing per pixel.
-    checks = {"models/patchmatchnet.py:forward", "models/d2hc_rmvsnet.py:_hypotheses"}
+    checks = {"models/patchmatchnet.py:forward", "models/d2hc_rmvsnet.py:_hypotheses", "models/guidenet.py:forward"}
     assert set(value_reads) <= checks, value_reads

@@ -215,6 +215,8 @@ def test_unguided_ignores_hints_and_every_model_ignores_source_views(tiny_batch:
         (lambda b: {**b, "images": b["images"][:, :, :1]}, r"batch\['images'\]: expected \[B, V, 3, H, W\]"),
         (lambda b: {**b, "images": b["images"][..., :36]}, "expected H and W divisible by 8"),
         (lambda b: {**b, "depth_max": b["depth_min"]}, "expected 0 <= depth_min < depth_max"),
+        (lambda b: {**b, "depth_max": torch.full_like(b["depth_max"], float("nan"))}, "expected 0 <= depth_min < depth_max"),
+        (lambda b: {**b, "depth_min": -b["depth_min"]}, "expected 0 <= depth_min < depth_max"),
     ],
 )
 def test_bad_input_raises_a_clear_error(change, message, tiny_batch: dict[str, Any]) -> None:

@@ -502,7 +502,8 @@ class GuideNet(MVSModel):
         image = batch["images"][:, 0]
         depth_min = batch["depth_min"].to(image)[:, None, None]
         depth_max = batch["depth_max"].to(image)[:, None, None]
-        if not bool((depth_max > depth_min).all()) or not bool((depth_min >= 0).all()):
+        # Negated comparisons, so that NaN is refused too.
+        if bool((~(depth_max > depth_min)).any()) or bool((~(depth_min >= 0)).any()):
             raise ValueError("batch['depth_min'], batch['depth_max']: expected 0 <= depth_min < depth_max per sample")
         prior = self.prior(batch, image) if self.config.output == "prior" else None
         guides = self.image_branch(image)
