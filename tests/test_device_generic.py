@@ -25,22 +25,19 @@ NETWORKS = ("mvsnet", "cas_mvsnet", "ucsnet", "d2hc_rmvsnet", "patchmatchnet", "
 
 @pytest.fixture
 def value_reads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
-    """``bool()`` of a meta tensor answers False, ``float()`` 0.0; the ``file:function`` of each
-    such read is listed."""
+    """``bool()`` of a meta tensor answers False; the ``file:function`` of each such read is listed."""
     reads: list[str] = []
+    plain = torch.Tensor.__bool__
 
-    def shim(plain: Any, answer: Any) -> Any:
-        def read(self: torch.Tensor) -> Any:
-            if self.device.type != "meta":
-                return plain(self)
-            frames = [f for f in traceback.extract_stack() if "/mvg/" in f.filename.replace(chr(92), "/")]
-            reads.append(f"{frames[-1].filename.replace(chr(92), '/').split('/mvg/')[-1]}:{frames[-1].name}")
-            return answer
+    def read(self: torch.Tensor) -> bool:
+        if self.device.type != "meta":
+            return plain(self)
+        paths = [(f.filename.replace("\\", "/"), f.name) for f in traceback.extract_stack()]
+        path, function = [(p, n) for p, n in paths if "/mvg/" in p][-1]
+        reads.append(f"{path.split('/mvg/')[-1]}:{function}")
+        return False
 
-        return read
-
-    monkeypatch.setattr(torch.Tensor, "__bool__", shim(torch.Tensor.__bool__, False))
-    monkeypatch.setattr(torch.Tensor, "__float__", shim(torch.Tensor.__float__, 0.0))
+    monkeypatch.setattr(torch.Tensor, "__bool__", read)
     return reads
 
 
