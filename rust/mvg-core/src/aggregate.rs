@@ -12,13 +12,12 @@
 
 use rayon::prelude::*;
 
-use crate::bits::RowBits;
+use crate::bits::{for_each_valid, is_valid, RowBits};
 use crate::camera::{cameras_from_slices, round_pixel, round_pixel_parts, Camera, Projector};
 use crate::dims::{for_each_pair_with, Dims, Exec};
 use crate::error::{check_len, HintError};
 use crate::filter::{filter_clean, filter_reference, FilterParams};
 use crate::map::{HintMap, Hit};
-use crate::sample::{for_each_valid, is_valid};
 
 /// Which behaviour to follow.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -1,11 +1,10 @@
-//! Bitmaps of the pixels that hold a hint, so that window scans over sparse maps touch a
-//! few words instead of every pixel.
+//! Which values are hints ([`is_valid`]: finite and `> 0`), found 64 at a time without
+//! branches ([`valid_mask`], [`for_each_valid`]), and bitmaps of the pixels that hold a hint,
+//! so that window scans over sparse maps touch a few words instead of every pixel.
 //!
 //! [`RowBits`] marks the hints of a whole map row by row; [`Band`] holds the hints of the rows
 //! `v - r ..= v + r` around the row `v` being swept, one word per column, so that the hints in
 //! a `(2r + 1)`-row window are the set bits of a few consecutive words.
-
-use crate::sample::valid_mask;
 
 /// Largest side of a window that a [`Band`] can hold (one bit per row in a 64-bit word).
 pub const MAX_WINDOW: usize = 63;
@@ -50,6 +49,102 @@ pub(crate) fn for_each_set_bit(words: &[u64], mut f: impl FnMut(usize)) {
     }
     for &j in &found[..count] {
         f(usize::from(j));
+    }
+}
+
+/// A depth is a hint when it is finite and positive.
+#[inline]
+pub(crate) fn is_valid(d: f32) -> bool {
+    d > 0.0 && d.is_finite()
+}
+
+/// Whether `d` is a hint, from its bits: a positive sign with bits above `+0.0` and below
+/// `+inf` is exactly a finite `d > 0` (the form the compiler vectorises).
+#[inline(always)]
+fn is_hint_bits(d: f32) -> bool {
+    let bits = d.to_bits() as i32;
+    (bits > 0) & (bits < 0x7f80_0000)
+}
+
+/// Bit `j` set when `block[j]` is a hint (see [`byte_mask`]): the portable form, for targets
+/// without SSE2.
+#[cfg(not(all(target_arch = "x86_64", target_feature = "sse2")))]
+#[inline(always)]
+fn valid_mask64(block: &[f32; 64]) -> u64 {
+    let bytes: [u8; 64] = std::array::from_fn(|j| u8::from(is_hint_bits(block[j])));
+    bytes
+        .chunks_exact(8)
+        .enumerate()
+        .fold(0u64, |mask, (k, eight)| {
+            let mut word = [0u8; 8];
+            word.copy_from_slice(eight);
+            mask | (byte_mask(word) << (8 * k))
+        })
+}
+
+/// Bit `j` set when `block[j]` is a hint: [`is_hint_bits`] on four values at a time with
+/// SSE2 integer compares (unaffected by the denormals-are-zero mode, like the bit test),
+/// the lanes narrowed to bytes and their signs gathered sixteen at a time (`pmovmskb`).
+#[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+#[inline(always)]
+fn valid_mask64(block: &[f32; 64]) -> u64 {
+    use core::arch::x86_64::{
+        __m128i, _mm_and_si128, _mm_cmpgt_epi32, _mm_cmplt_epi32, _mm_loadu_si128,
+        _mm_movemask_epi8, _mm_packs_epi16, _mm_packs_epi32, _mm_set1_epi32, _mm_setzero_si128,
+    };
+    let mut mask = 0u64;
+    for (k, sixteen) in block.chunks_exact(16).enumerate() {
+        let four = |i: usize| -> __m128i {
+            let lanes = &sixteen[4 * i..4 * i + 4];
+            debug_assert_eq!(lanes.len(), 4);
+            // SAFETY: SSE2 is enabled at compile time (the `cfg` of this function), and
+            // `lanes` is 4 in-bounds f32 of `block` (16 bytes, the unaligned load's size).
+            unsafe {
+                let v = _mm_loadu_si128(lanes.as_ptr().cast());
+                // Bits above +0.0 and below +inf as i32: exactly a finite d > 0.
+                _mm_and_si128(
+                    _mm_cmpgt_epi32(v, _mm_setzero_si128()),
+                    _mm_cmplt_epi32(v, _mm_set1_epi32(0x7f80_0000)),
+                )
+            }
+        };
+        let (a, b, c, d) = (four(0), four(1), four(2), four(3));
+        // SAFETY: SSE2 is enabled at compile time; these only combine registers. Lanes are
+        // 0 or -1, which saturating packs keep, in order (a, b, c, d).
+        let bits = unsafe {
+            _mm_movemask_epi8(_mm_packs_epi16(
+                _mm_packs_epi32(a, b),
+                _mm_packs_epi32(c, d),
+            ))
+        };
+        mask |= u64::from(bits as u16) << (16 * k);
+    }
+    mask
+}
+
+/// Bit `j` set when `values[j]` is a hint (at most 64 values), computed without branches.
+#[inline]
+pub(crate) fn valid_mask(values: &[f32]) -> u64 {
+    match values.try_into() {
+        Ok(block) => valid_mask64(block),
+        Err(_) => values.iter().enumerate().fold(0u64, |mask, (j, &d)| {
+            mask | (u64::from(is_hint_bits(d)) << j)
+        }),
+    }
+}
+
+/// Calls `f(index, value)` for every hint of `values`, in increasing index order, without a
+/// data-dependent branch per block (see [`for_each_set_bit`]).
+#[inline]
+pub(crate) fn for_each_valid(values: &[f32], mut f: impl FnMut(usize, f32)) {
+    const GROUP: usize = 64 * GROUP_WORDS;
+    let mut masks = [0u64; GROUP_WORDS];
+    for (g, group) in values.chunks(GROUP).enumerate() {
+        let words = group.len().div_ceil(64);
+        for (mask, word_values) in masks.iter_mut().zip(group.chunks(64)) {
+            *mask = valid_mask(word_values);
+        }
+        for_each_set_bit(&masks[..words], |j| f(g * GROUP + j, group[j]));
     }
 }
 
@@ -227,15 +322,13 @@ mod tests {
         let mut copy = vec![-1.0; w * h];
         let bits = RowBits::copy_hints(&values, w, &mut copy);
         for (&v, &c) in values.iter().zip(&copy) {
-            assert_eq!(c, if crate::sample::is_valid(v) { v } else { 0.0 });
+            assert_eq!(c, if is_valid(v) { v } else { 0.0 });
         }
-        let same = RowBits::from_fn(h, w, |p| crate::sample::is_valid(values[p]));
+        let same = RowBits::from_fn(h, w, |p| is_valid(values[p]));
         for row in 0..h {
             let mut got = Vec::new();
             bits.for_each_in_row(row, |c| got.push(c));
-            let want: Vec<usize> = (0..w)
-                .filter(|&c| crate::sample::is_valid(values[row * w + c]))
-                .collect();
+            let want: Vec<usize> = (0..w).filter(|&c| is_valid(values[row * w + c])).collect();
             assert_eq!(got, want);
             for c in 0..w {
                 assert_eq!(bits.contains(row, c), want.contains(&c));
@@ -271,9 +364,85 @@ mod tests {
                 }
                 let want: Vec<(usize, usize)> = (u0..u1)
                     .flat_map(|c| (lo..hi).map(move |row| (row, c)))
-                    .filter(|&(row, c)| crate::sample::is_valid(values[row * w + c]))
+                    .filter(|&(row, c)| is_valid(values[row * w + c]))
                     .collect();
                 assert_eq!(got, want, "row {v}, columns {u0}..{u1}");
+            }
+        }
+    }
+
+    #[test]
+    fn valid_mask_agrees_with_is_valid_on_any_bits() {
+        // Pseudo-random bit patterns (every sign, exponent and NaN payload) and the edges of
+        // the hint range, in every lane of a 64-value block.
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let edges = [
+            0u32,
+            1,
+            0x7f7f_ffff,
+            0x7f80_0000,
+            0x7f80_0001,
+            0x8000_0000,
+            0xffff_ffff,
+        ];
+        for round in 0..200 {
+            let block: Vec<f32> = (0..64)
+                .map(|j| {
+                    state = state
+                        .wrapping_mul(6_364_136_223_846_793_005)
+                        .wrapping_add(1_442_695_040_888_963_407);
+                    let bits = if (round + j) % 5 == 0 {
+                        edges[(state >> 40) as usize % edges.len()]
+                    } else {
+                        (state >> 32) as u32
+                    };
+                    f32::from_bits(bits)
+                })
+                .collect();
+            let want = block
+                .iter()
+                .enumerate()
+                .fold(0u64, |m, (j, &d)| m | (u64::from(is_valid(d)) << j));
+            assert_eq!(valid_mask(&block), want, "round {round}");
+        }
+    }
+
+    #[test]
+    fn for_each_valid_visits_exactly_the_hints_in_order() {
+        let specials = [
+            0.0,
+            -0.0,
+            1.5,
+            f32::NAN,
+            -f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MAX,
+            f32::MIN_POSITIVE,
+            1e-45,
+            -2.0,
+        ];
+        // Lengths around the word and group sizes, sparse and dense.
+        for len in [0, 1, 7, 63, 64, 65, 511, 512, 513, 1100] {
+            for step in [1, 3, 17] {
+                let values: Vec<f32> = (0..len)
+                    .map(|i| {
+                        if i % step == 0 {
+                            specials[(i * 7 / step) % specials.len()]
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect();
+                let mut got = Vec::new();
+                for_each_valid(&values, |i, d| got.push((i, d.to_bits())));
+                let want: Vec<(usize, u32)> = values
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, &d)| is_valid(d))
+                    .map(|(i, d)| (i, d.to_bits()))
+                    .collect();
+                assert_eq!(got, want, "len {len}, step {step}");
             }
         }
     }

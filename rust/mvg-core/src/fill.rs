@@ -20,9 +20,9 @@
 //! rings of grid cells (about one hint per cell) outwards and stops once no unvisited cell can
 //! hold a nearer hint.
 
+use crate::bits::is_valid;
 use crate::dims::{for_each_chunk, Dims, Exec};
 use crate::error::{check_len, parameter, HintError};
-use crate::sample::is_valid;
 
 /// Settings of [`bilateral_fill`] (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -7,13 +7,12 @@
 //! Reference mode needs only the reference intrinsics.
 
 use crate::aggregate::{CameraSlices, Mode, Output};
-use crate::bits::RowBits;
+use crate::bits::{is_valid, RowBits};
 use crate::camera::{cameras_from_slices, intrinsics_from_slice, Camera};
 use crate::dims::{for_each_pair, Dims, Exec};
 use crate::error::{check_len, HintError};
 use crate::filter::{filter_clean, filter_reference, FilterParams};
 use crate::map::{HintMap, Hit};
-use crate::sample::is_valid;
 
 /// An aggregated map stack `[batch, height, width]` and, for clean mode, its source map.
 #[derive(Debug, Clone, Copy)]
