@@ -5,8 +5,8 @@ the session-9 code), measured in the same run.
 Frames: one view of a procedural scene (:func:`mvg.data.synth.generate_scene`, its image and exact
 depth) at each ``--sizes`` (default the HoloLens evaluation size 352x512 and ICL-NUIM's 480x640),
 hints drawn at each ``--densities`` (fraction of pixels, uniform); the fill with the image alone
-(``mvg.hints.BILATERAL``) and with the depth, scaled by 1.2, as a guide (the recommended model's
-``mvg.baselines.BILATERAL_MVS``). The calls are timed in rounds (one of each per round), so all
+(``mvg.fills.BILATERAL``) and with the depth, scaled by 1.2, as a guide (the recommended model's
+``mvg.fills.BILATERAL_MVS``). The calls are timed in rounds (one of each per round), so all
 numbers of a frame come from the same stretch of machine load; each time is the median over the
 rounds and each ratio the median of the per-round ratios. Outputs are checked against the
 tie-exact reference once per frame (max relative difference printed).
@@ -37,9 +37,9 @@ sys.path[:0] = [str(ROOT / "tests"), str(ROOT / "bench")]
 from bilateral_reference import fill_reference  # noqa: E402
 from other_core import load_core, using_core  # noqa: E402
 
-from mvg.baselines import BILATERAL_MVS  # noqa: E402
 from mvg.data.synth import generate_scene  # noqa: E402
-from mvg.hints import BILATERAL, bilateral_fill, sample_hints  # noqa: E402
+from mvg.fills import BILATERAL, BILATERAL_MVS  # noqa: E402
+from mvg.hints import bilateral_fill, sample_hints  # noqa: E402
 
 
 def frame(height: int, width: int, density: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -203,7 +203,7 @@ FINDINGS = """\
 hints, runs the robust DTU-fine-tuned PatchmatchNet on the rest, and fills the hints with plane
 fits to each pixel's 12 nearest hints weighted by distance, by colour similarity in the reference
 image (5x5 means) and by similarity in *the network's own depth* (`bilateral_mvs`,
-`mvg.baselines.BILATERAL_MVS`); the upstream DTU PatchmatchNet takes the samples without hints.
+`mvg.fills.BILATERAL_MVS`); the upstream DTU PatchmatchNet takes the samples without hints.
 Non-hint pixels: 0.1 % 0.245 against interpolation's 0.326 (0.75x), 0.5 % 0.097 vs 0.151 (0.64x),
 1 % 0.063 vs 0.106, 3 % 0.032 vs 0.058, 10 % 0.016 vs 0.031, sensor-like hints (3 %, 1 % noise, 5 %
 outliers) 0.059 vs 0.141 (0.42x), scan lines 0.062 vs 0.087 (0.71x), and without hints the DTU

@@ -4,7 +4,7 @@ per pixel with its hints' dense prior by a trained U-Net head (:class:`mvg.model
 outlier hints dropped first, then ``log depth = w log prior + (1 - w) log mvs + r``; the prior is
 ``bilateral_mvs`` (session 10): plane fits to each pixel's nearest hints weighted by similarity in
 colour and in the network's own depth, :func:`mvg.hints.bilateral_fill` with
-:data:`mvg.baselines.BILATERAL_MVS`, so the network shows the prior where depth edges are); a sample
+:data:`mvg.fills.BILATERAL_MVS`, so the network shows the prior where depth edges are); a sample
 without hints goes to the upstream DTU-trained PatchmatchNet (``checkpoints/patchmatchnet-dtu.pt``),
 the best unguided network the project has (the robust one is 2-33 % worse without hints).
 
@@ -64,7 +64,7 @@ OUT = RUNS / "rec2"
 AUGMENT = {"density": (0.0008, 0.12), "noise": (0.0, 0.015), "outliers": (0.0, 0.08),
            "patterns": ("uniform", "uniform", "lines")}  # fmt: skip
 CROP = (192, 256)
-PRIOR = "bilateral_mvs"  # the blend's dense prior (mvg.models.blend.PRIORS)
+PRIOR = "bilateral_mvs"  # the blend's dense prior (mvg.models.blend.BLEND_FILLS)
 
 
 def data_configs() -> dict[str, object]:
@@ -100,7 +100,7 @@ def cache_part(model, name: str, data, draw: int) -> Path:
     """``$MVG_RUNS/rec2/cache/{name}-{draw}.pt``: every sample of ``data`` under pass ``draw``'s
     hints, with the frozen network's outputs on the cleaned hints (float16 images)."""
     from mvg.fsutil import atomic_path
-    from mvg.train import build_dataset, set_epoch
+    from mvg.data.datasets import build_dataset, set_epoch
 
     path = OUT / "cache" / f"{name}-{draw}.pt"
     if path.is_file():

@@ -8,15 +8,15 @@ Rows (``runner.synth_row`` protocol: synthetic train split, Adam 1e-3, batch 1):
 - ``t2-guidenet-fmvg``: the same network with the filtered multi-view hints (fmvg), the exact
   input the guided MVS networks get, plus the reference image;
 - ``t2-guidenet-prior-{g,fmvg}``: the same network with ``output=prior``: a bounded relative
-  residual over a dense fill of the hints (:func:`mvg.models.guidenet.hint_prior`), which starts
+  residual over a dense fill of the hints (:func:`mvg.fills.plane_fill`), which starts
   as that fill (the zero-initialised residual);
 - ``t2-guidenet-prior-l1-{g,fmvg}``: the same with ``depth_loss=log_l1`` (L1 on the log depth
   instead of smooth L1 on the depth);
 - ``t2-interp-{g,mvg,fmvg}``: no network: the hints linearly interpolated over their Delaunay
   triangulation (nearest hint outside it), the floor any completion network must beat
   (:func:`mvg.baselines.interpolate_hints`, ``mvg eval --baseline interpolation``);
-- ``t2-prior-{g,mvg,fmvg}``: no network: ``hint_prior`` alone (what the prior rows start from;
-  :func:`mvg.baselines.prior_hints`, ``mvg eval --baseline prior``);
+- ``t2-prior-{g,mvg,fmvg}``: no network: ``plane_fill`` alone (what the prior rows start from;
+  :func:`mvg.fills.plane_fill_map`, ``mvg eval --baseline prior``);
 - for comparison, Table 1's ``t1-mvsnet-fmvg`` and Table 4's ``t4-cas_mvsnet-fmvg`` (run those
   scripts first; their rows are read from the cache).
 
@@ -38,7 +38,7 @@ from collections.abc import Sequence
 from runner import RESULTS, Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
 from runner import synth_data, synth_row, synth_test, train
 
-from mvg.baselines import interpolate_hints, prior_hints
+from mvg.fills import interpolate_hints, plane_fill_map
 from mvg.config import DataConfig
 
 TESTS = ("synth-test", "hololens-test")
@@ -46,7 +46,7 @@ COMPARED = ("t1-mvsnet-fmvg", "t4-cas_mvsnet-fmvg")
 
 
 #: The no-network rows: ``t2-<name>-<guidance>`` fills the hints with the function.
-FILLS = {"interp": interpolate_hints, "prior": prior_hints}
+FILLS = {"interp": interpolate_hints, "prior": plane_fill_map}
 
 
 def interpolation_row(name: str, data: DataConfig, fill: str = "interp") -> dict:
@@ -54,7 +54,7 @@ def interpolation_row(name: str, data: DataConfig, fill: str = "interp") -> dict
     an evaluation, as row ``t2-<fill>-<guidance>``)."""
     from mvg.evaluate import DepthMetrics
     from mvg.fsutil import atomic_write_text
-    from mvg.train import build_dataset
+    from mvg.data.datasets import build_dataset
 
     path = RESULTS / f"t2-{fill}-{data.guidance}__{name}.json"
     if path.is_file():

@@ -32,6 +32,7 @@ import torch
 
 from mvg.errors import CheckpointError
 from mvg.fsutil import atomic_path
+from mvg.models import model_from_config
 
 log = logging.getLogger(__name__)
 
@@ -191,8 +192,6 @@ def load_model(
     Returns:
         ``(model, checkpoint)`` with the model on ``device`` in eval mode.
     """
-    from mvg.models import model_from_config
-
     checkpoint = load_checkpoint(path, model_name=model_name)
     try:
         model = model_from_config(checkpoint["model"])

@@ -2,7 +2,8 @@
 
 Everything is built inside :func:`main`; importing this module does nothing. Each
 subcommand lives in :mod:`mvg.commands` as a module with ``add_arguments(parser)`` and
-``run(args) -> int``; the heavy imports (torch, pycolmap) happen inside ``run``.
+``run(args) -> int``, imported when the parser is built; an optional dependency (pycolmap)
+is imported only by the functions that need it.
 """
 
 from __future__ import annotations
@@ -10,8 +11,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import platform
 import sys
 from collections.abc import Sequence
+from importlib.metadata import PackageNotFoundError, version
+
+import mvg
+from mvg import _core
+from mvg.errors import MvgError
 
 # name -> (module under mvg.commands, one-line help). A static table, not discovery.
 _SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -30,8 +37,6 @@ log = logging.getLogger("mvg")
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from mvg.errors import MvgError
-
     return (MvgError, ValueError, TypeError, FileNotFoundError, NotADirectoryError, PermissionError)
 
 
@@ -51,12 +56,6 @@ def _one_line(exc: BaseException) -> str:
 def version_line() -> str:
     """``mvg X (core Y; python, numpy, torch versions)``: what a bug report needs, read from the
     installed packages' metadata (torch is not imported)."""
-    import platform
-    from importlib.metadata import PackageNotFoundError, version
-
-    import mvg
-    from mvg import _core
-
     def installed(name: str) -> str:
         try:
             return version(name)

@@ -96,6 +96,7 @@ class ModelConfig:
         self.guidance_config()  # validates k, c, c_units, downsample
 
     def guidance_config(self):  # -> mvg.modulation.GuidanceConfig (torch import deferred)
+        # lazy: torch (mvg.config reads and checks configs without it)
         from mvg.modulation import GuidanceConfig
 
         return GuidanceConfig(k=self.k, c=self.c, c_units=self.c_units, downsample=self.downsample, stages=self.stages)

@@ -14,6 +14,7 @@ Names (also the keys of ``mvg eval --json``): ``err_abs_1`` .. ``err_abs_4``,
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Iterator, Mapping
@@ -22,6 +23,11 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from mvg.config import GUIDANCE_MODES, DataConfig, from_dict
+from mvg.data.io import write_pfm
+from mvg.device import to_device
+from mvg.progress import track
 
 log = logging.getLogger(__name__)
 
@@ -217,26 +223,6 @@ def format_comparison(columns: Mapping[str, Mapping[str, float]], *, suffix: str
     return "\n".join(lines)
 
 
-def holds_float64(device: torch.device | str) -> bool:
-    """Whether tensors of ``device`` can be float64 (Apple's ``mps`` cannot)."""
-    return torch.device(device).type != "mps"
-
-
-def to_device(value: Any, device: torch.device) -> Any:
-    """``value`` (a tensor, or a dict/list of them, as collated) moved to ``device``; float64
-    tensors (a batch's ``ref_cam_from_world``, which fusion reads on the CPU) stay where they
-    are on a device without float64, rather than being rounded."""
-    if isinstance(value, torch.Tensor):
-        if value.dtype == torch.float64 and not holds_float64(device):
-            return value
-        return value.to(device, non_blocking=True)
-    if isinstance(value, Mapping):
-        return {k: to_device(v, device) for k, v in value.items()}
-    if isinstance(value, list):
-        return [to_device(v, device) for v in value]
-    return value
-
-
 def restart_random_draws(model: torch.nn.Module) -> None:
     """Restart, from its seed, the generator of every submodule of ``model`` that draws random
     samples at inference (PatchmatchNet's ``eval_init="random"``, as upstream): the depth of a
@@ -265,8 +251,6 @@ def predict(
         ``(batch, outputs)`` with the batch as loaded (on the CPU) and ``outputs["depth"]``,
         ``outputs["confidence"]`` ``[B, H, W]`` float32 on the CPU.
     """
-    from mvg.progress import track
-
     device = torch.device(device)
     model.eval()
     use_amp = amp and device.type == "cuda"
@@ -283,8 +267,6 @@ def predict(
 
 def save_prediction(save_dir: Path, scene: str, view_id: int, depth: torch.Tensor, confidence: torch.Tensor) -> None:
     """Write ``save_dir/scene/{depth_est,confidence}/{view_id:08d}.pfm`` (atomic)."""
-    from mvg.data.io import write_pfm
-
     root = Path(save_dir) / scene
     write_pfm(root / "depth_est" / f"{view_id:08d}.pfm", depth.numpy().astype(np.float32))
     write_pfm(root / "confidence" / f"{view_id:08d}.pfm", confidence.numpy().astype(np.float32))
@@ -331,10 +313,6 @@ def data_config_for_checkpoint(checkpoint: Mapping[str, Any], root: str | Path, 
     authors' ``eval.py``); the layout defaults to ``mvsnet``; dataset ``options`` are not
     inherited (training crops rarely suit evaluation). ``overrides`` with value None are ignored.
     """
-    import dataclasses
-
-    from mvg.config import DataConfig, from_dict
-
     saved = checkpoint.get("config")
     if saved is not None:
         base = from_dict(saved).data
@@ -356,8 +334,6 @@ def data_config_for_baseline(baseline: str, root: str | Path, **overrides: Any) 
     :func:`data_config_for_checkpoint` without a saved config (``DataConfig`` defaults,
     ``overrides`` with value None ignored).
     """
-    from mvg.config import GUIDANCE_MODES
-
     guidance, density = overrides.get("guidance"), overrides.get("density")
     modes = [mode for mode in GUIDANCE_MODES if mode != "none"]
     if guidance is None or guidance == "none":
@@ -390,5 +366,4 @@ __all__ = [
     "predict",
     "restart_random_draws",
     "save_prediction",
-    "to_device",
 ]

@@ -31,8 +31,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from mvg.data.io import read_pair_file
+from mvg.errors import DataError
 from mvg.fsutil import atomic_write_bytes
 from mvg.geometry import MIN_DEPTH, depth_to_points, invert_pose, project_points
+from mvg.progress import track
+from mvg.viz import to_rgb8
 
 log = logging.getLogger(__name__)
 
@@ -221,6 +225,7 @@ def fuse_view(
 
 def prune_points(points: np.ndarray, radius: float) -> np.ndarray:
     """``[N]`` bool keep-mask: a point is dropped when a later-indexed point lies within ``radius``."""
+    # lazy: scipy (only pruning needs it)
     from scipy.spatial import cKDTree
 
     points = np.asarray(points)
@@ -256,8 +261,6 @@ def fuse_depth_maps(
     Returns:
         :class:`FusedCloud` (possibly empty).
     """
-    from mvg.progress import track
-
     all_points, all_colors, all_ids = [], [], []
     for ref_id in track(list(pairs), desc="fuse", unit="view", enabled=progress):
         if ref_id not in views:
@@ -294,8 +297,6 @@ def views_from_batch(
     Returns:
         ``[(view_id, ViewDepth), ...]`` for each of the ``B`` reference views.
     """
-    from mvg.viz import to_rgb8
-
     depth = outputs["depth"]
     if depth.dim() != 3:
         raise ValueError(f"outputs['depth']: expected [B, H, W], got {list(depth.shape)}")
@@ -318,8 +319,6 @@ def views_from_batch(
 
 def pairs_from_file(path: str | Path) -> dict[int, list[int]]:
     """``{reference view id: [source view ids, best first]}`` of a ``pair.txt``."""
-    from mvg.data.io import read_pair_file
-
     return {pair.ref: list(pair.sources) for pair in read_pair_file(path)}
 
 
@@ -353,9 +352,8 @@ def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = 
 
 def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     """``(points [N, 3] float64, colors [N, 3] uint8 or None)`` of a PLY point cloud."""
+    # lazy: trimesh (only reading a PLY needs it)
     import trimesh
-
-    from mvg.errors import DataError
 
     path = Path(path)
     if not path.is_file():

@@ -21,10 +21,12 @@ Typical use::
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import numbers
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -35,7 +37,8 @@ if TYPE_CHECKING:
     from mvg._core import FillSettings, FilterSettings, SurfaceSettings
 
 __all__ = [
-    "BILATERAL",
+    "BilateralSettings",
+    "Settings",
     "aggregate_hints",
     "bilateral_fill",
     "derive_seed",
@@ -78,11 +81,38 @@ SURFACE_TEST: SurfaceSettings = {
     "min_extent": 0.25,
 }
 
-#: :func:`bilateral_fill`'s defaults, chosen on the first 8 of the 25 HoloLens test keyframes
-#: (fmvg hints at 0.1 %, 0.5 %, 3 % and 3 % on scan lines; session 9, ``err_rel_0.02_nonhint``):
-#: ``spatial`` 0.3 suits sparse uniform hints best, 0.5 scan lines; colour 0.1-0.3 all within 1 %.
-#: ``guide_sigma`` applies only with a ``guide`` (see :data:`mvg.baselines.BILATERAL_MVS`).
-BILATERAL: FillSettings = {"neighbors": 12, "spatial": 0.4, "color": 0.15, "ridge": 1e-2, "color_window": 1, "guide_sigma": 0.07}
+
+@dataclass(frozen=True)
+class Settings(Mapping[str, Any]):
+    """A frozen record of a function's keyword arguments (a subclass declares them as fields). It
+    reads as a mapping of them, so ``f(**settings)`` and ``{**settings, "name": value}`` work."""
+
+    def __getitem__(self, name: str) -> Any:
+        if name not in {f.name for f in dataclasses.fields(self)}:
+            raise KeyError(name)
+        return getattr(self, name)
+
+    def __iter__(self) -> Iterator[str]:
+        return (f.name for f in dataclasses.fields(self))
+
+    def __len__(self) -> int:
+        return len(dataclasses.fields(self))
+
+
+@dataclass(frozen=True)
+class BilateralSettings(Settings):
+    """The settings of :func:`bilateral_fill` (see it for their meaning); named presets are in
+    :mod:`mvg.fills`. The defaults were chosen on the first 8 of the 25 HoloLens test keyframes
+    (fmvg hints at 0.1 %, 0.5 %, 3 % and 3 % on scan lines; ``err_rel_0.02_nonhint``): ``spatial``
+    0.3 suits sparse uniform hints best, 0.5 scan lines; colour 0.1-0.3 all within 1 %.
+    ``guide_sigma`` applies only with a ``guide`` (see :data:`mvg.fills.BILATERAL_MVS`)."""
+
+    neighbors: int = 12
+    spatial: float = 0.4
+    color: float = 0.15
+    ridge: float = 1e-2
+    color_window: int = 1
+    guide_sigma: float = 0.07
 
 
 # ----------------------------------------------------------------------------- conversions
@@ -572,12 +602,12 @@ def bilateral_fill(
     image: Any,
     *,
     guide: Any = None,
-    neighbors: int = BILATERAL["neighbors"],
-    spatial: float = BILATERAL["spatial"],
-    color: float = BILATERAL["color"],
-    ridge: float = BILATERAL["ridge"],
-    color_window: int = BILATERAL["color_window"],
-    guide_sigma: float = BILATERAL["guide_sigma"],
+    neighbors: int = BilateralSettings.neighbors,
+    spatial: float = BilateralSettings.spatial,
+    color: float = BilateralSettings.color,
+    ridge: float = BilateralSettings.ridge,
+    color_window: int = BilateralSettings.color_window,
+    guide_sigma: float = BilateralSettings.guide_sigma,
     num_threads: int | None = None,
 ) -> Any:
     """Dense depth from sparse hints, guided by the image of the same view (Rust core).
@@ -729,6 +759,7 @@ def _reject_outliers_one(
     hints: np.ndarray, neighbors: int, tolerance: float, mad_factor: float, min_agree: int, iterations: int
 ) -> np.ndarray:
     """One ``[H,W]`` map of :func:`reject_outlier_hints` (float32, a copy)."""
+    # lazy: scipy (only outlier rejection needs it)
     from scipy.spatial import cKDTree
 
     out = hints.copy()

@@ -39,8 +39,16 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mvg.evaluate import restart_random_draws
-from mvg.hints import _camera_matrices, _to_numpy
+from mvg.baselines import build_baseline
+from mvg.checkpoint import load_model
+from mvg.data.datasets import rank_sources_by_pose
+from mvg.data.sample import GUIDANCE_MODES, NUM_DEPTHS, depth_hypotheses, depth_range_from, poses_from_reference
+from mvg.device import resolve_device
+from mvg.evaluate import data_config_for_checkpoint, predict, restart_random_draws
+from mvg.fusion import FusionConfig, ViewDepth, fuse_depth_maps
+from mvg.hints import _camera_matrices, _to_numpy, aggregate_hints
+from mvg.packaged import DEMO_CHECKPOINTS, packaged_checkpoint
+from mvg.progress import track
 
 log = logging.getLogger(__name__)
 
@@ -193,9 +201,6 @@ class DepthEstimator:
         amp: bool = False,
         num_threads: int | None = None,
     ) -> None:
-        from mvg.data.sample import GUIDANCE_MODES, NUM_DEPTHS
-        from mvg.train import resolve_device
-
         if guidance not in GUIDANCE_MODES:
             raise ValueError(f"guidance: expected one of {GUIDANCE_MODES}, got {guidance!r}")
         if getattr(model, "guided", False) != (guidance != "none"):
@@ -221,10 +226,6 @@ class DepthEstimator:
         """The network of an mvg checkpoint (None: the recommended model shipped with mvg), with
         the hint mode and views per sample it was trained with (as ``mvg eval`` takes them).
         ``options``: those of the class (``num_depths``, ``num_views``, ``amp``, ``num_threads``)."""
-        from mvg.checkpoint import load_model
-        from mvg.commands.reconstruct import DEMO_CHECKPOINTS, packaged_checkpoint
-        from mvg.evaluate import data_config_for_checkpoint
-
         if path is None:
             path = packaged_checkpoint(DEMO_CHECKPOINTS["fmvg"], option="path")
         model, checkpoint = load_model(path, "cpu")
@@ -238,8 +239,6 @@ class DepthEstimator:
     ) -> "DepthEstimator":
         """A no-network baseline of :mod:`mvg.baselines` (``"interpolation"``, ``"prior"``,
         ``"bilateral"``) filling the hints of ``guidance`` (a hint mode other than ``"none"``)."""
-        from mvg.baselines import build_baseline
-
         if guidance == "none":
             raise ValueError("guidance: a baseline fills the hints, so it needs a hint mode ('g', 'mvg' or 'fmvg'), got 'none'")
         return cls(build_baseline(name), guidance=guidance, device=device, **options)
@@ -247,8 +246,6 @@ class DepthEstimator:
     def _aggregate(self, sparse: np.ndarray, intrinsics: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
         """Every view's ``sparse [V,H,W]`` in the reference view ``[H,W]`` float32, through the
         occlusion filter in hint mode ``"fmvg"``."""
-        from mvg.hints import aggregate_hints
-
         filter = "occlusion" if self.guidance == "fmvg" else None
         return aggregate_hints(sparse, intrinsics, cam_from_world, filter=filter, num_threads=self.num_threads)
 
@@ -264,9 +261,6 @@ class DepthEstimator:
         """Depth of view 0 from ``images [V,H,W,3]``, ``intrinsics [V,3,3]``, ``cam_from_world
         [V,4,4]`` and ``sparse_depth [V,H,W]`` or ``[H,W]`` (see the module docs); ``depth_range``
         ``(min, max)`` or None (from the hints; then ``sparse_depth`` must hold some)."""
-        from mvg.data.sample import depth_range_from
-        from mvg.evaluate import predict
-
         rgb = _images(images)
         views, height, width = rgb.shape[:3]
         k = _cameras(intrinsics, "intrinsics", views, 3)
@@ -303,8 +297,6 @@ class DepthEstimator:
         ``images [1,V,3,H',W']``, ``intrinsics [1,V,3,3]``, ``cam_from_world [1,V,4,4]`` (in the
         reference camera's frame), ``ref_cam_from_world [1,4,4]``,
         ``depth_values [1,D]``, ``depth_min [1]``, ``depth_max [1]``, ``hints [1,1,H',W']``."""
-        from mvg.data.sample import depth_hypotheses, poses_from_reference
-
         height, width = rgb.shape[1:3]
         pad_h, pad_w = _round_up(height, PAD_MULTIPLE), _round_up(width, PAD_MULTIPLE)
         lo, hi = depth_range
@@ -345,10 +337,6 @@ class DepthEstimator:
             fusion: a :class:`mvg.fusion.FusionConfig` (None: its defaults, PatchmatchNet's).
             progress: log or show progress over the frames.
         """
-        from mvg.data.datasets import rank_sources_by_pose
-        from mvg.fusion import FusionConfig, ViewDepth, fuse_depth_maps
-        from mvg.progress import track
-
         rgb = _images(images)
         frames, height, width = rgb.shape[:3]
         k = _cameras(intrinsics, "intrinsics", frames, 3)

@@ -13,6 +13,8 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sized
 from typing import TypeVar
 
+from tqdm import tqdm
+
 _Item = TypeVar("_Item")
 
 log = logging.getLogger("mvg.progress")
@@ -61,8 +63,6 @@ def track(
         yield from items
         return
     if terminal if terminal is not None else sys.stderr.isatty():
-        from tqdm import tqdm
-
         yield from tqdm(items, desc=desc, total=total, unit=unit, leave=False)
         return
     start = last = clock()

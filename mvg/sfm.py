@@ -273,6 +273,7 @@ def model_from_reconstruction(reconstruction: pycolmap.Reconstruction) -> SfmMod
 
 def colmap_to_mvg_intrinsics(calibration: np.ndarray) -> np.ndarray:
     """``[3,3]`` COLMAP calibration (pixel centre at 0.5) to mvg intrinsics (pixel centre at 0)."""
+    # lazy: torch (the rest of mvg.sfm runs without it)
     from mvg.geometry import crop_intrinsics  # the one principal-point shift
 
     return crop_intrinsics(np.asarray(calibration, dtype=np.float64), -COLMAP_TO_MVG_PX, -COLMAP_TO_MVG_PX)

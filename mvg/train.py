@@ -28,102 +28,32 @@ import dataclasses
 import io
 import logging
 import math
-import os
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
+import torch.distributed as tdist
+from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from tqdm import tqdm
 
 from mvg.checkpoint import load_checkpoint, restore_model, rng_state, save_checkpoint, set_rng_state
-from mvg.config import DataConfig, ExperimentConfig, dump_config, from_dict, to_dict
+from mvg.config import ExperimentConfig, dump_config, from_dict, to_dict
+from mvg.data.datasets import build_dataset, set_epoch
+from mvg.device import DistEnv, resolve_device, to_device
 from mvg.errors import CheckpointError
-from mvg.evaluate import DepthMetrics, to_device
+from mvg.evaluate import DepthMetrics
 from mvg.fsutil import atomic_write_text
-
-if TYPE_CHECKING:
-    from mvg.data import MVSDataset, RGBDSequenceDataset
-    from mvg.models import MVSModel
+from mvg.models import MVSModel, build_model, model_class
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "last.pt"
 METRICS_NAME = "metrics.csv"
 CONFIG_NAME = "config.yaml"
-
-
-# ----------------------------------------------------------------------------- data
-
-
-def build_dataset(data: DataConfig, *, split: str | None = None) -> MVSDataset | RGBDSequenceDataset:
-    """The dataset a :class:`DataConfig` describes.
-
-    ``split`` is used when ``data.split`` is None and the root has that list (``train.txt``...):
-    training passes ``"train"`` so that a dataset root's val/test scenes stay out of training.
-
-    ``layout="mvsnet"``: :class:`mvg.data.MVSDataset`; ``"rgbd"``: :class:`mvg.data.RGBDSequenceDataset`.
-    """
-    from mvg.data import MVSDataset, RGBDSequenceDataset
-    from mvg.errors import DataError
-
-    root = Path(data.root)
-    if not data.root:
-        raise ValueError("data.root: expected a scene folder or dataset root, got nothing (use --data DIR)")
-    if not root.exists():
-        raise DataError(root, "data folder not found")
-    common: dict[str, Any] = {
-        "guidance": data.guidance,
-        "density": data.density,
-        "num_views": data.num_views,
-        "seed": data.seed,
-        **data.options,
-    }
-    if data.layout == "rgbd":
-        if data.poses is None:
-            raise ValueError("poses: the rgbd layout needs the pose file's convention (--poses cam_from_world or world_from_cam)")
-        if data.hint_source != "gt":
-            raise ValueError(f"hint_source: the rgbd layout samples hints from its depth maps, got {data.hint_source!r}")
-        return RGBDSequenceDataset(root, poses=data.poses, depth_scale=data.depth_scale, **common)
-    if data.split is None and split is not None and not (root / f"{split}.txt").is_file():
-        split = None
-    return MVSDataset(root, split=data.split or split, hint_source=data.hint_source, **common)
-
-
-def set_epoch(dataset: Any, epoch: int) -> None:
-    """Tell a dataset (or a Subset / ConcatDataset of them) which epoch is drawn."""
-    if hasattr(dataset, "set_epoch"):
-        dataset.set_epoch(epoch)
-    for inner in getattr(dataset, "datasets", ()):  # ConcatDataset
-        set_epoch(inner, epoch)
-    if hasattr(dataset, "dataset"):  # Subset
-        set_epoch(dataset.dataset, epoch)
-
-
-@dataclass(frozen=True)
-class DistEnv:
-    """This process's place in a torchrun launch (world size 1 without torchrun)."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @classmethod
-    def from_environ(cls) -> DistEnv:
-        world = int(os.environ.get("WORLD_SIZE", "1"))
-        if world <= 1:
-            return cls()
-        return cls(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
 
 
 def epoch_batches(dataset: Dataset, *, epoch: int, batch_size: int, seed: int, dist: DistEnv) -> list[list[int]]:
@@ -152,25 +82,6 @@ def _loader(dataset: Dataset, batches: Sequence[Sequence[int]], *, workers: int,
     )
 
 
-# ----------------------------------------------------------------------------- devices
-
-
-def resolve_device(name: str, dist: DistEnv = DistEnv()) -> torch.device:
-    """``"auto"`` -> CUDA if available else CPU; under torchrun on CUDA, ``cuda:LOCAL_RANK``."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(name)
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(f"device: {name!r} requested but CUDA is not available (use --device cpu)")
-        if dist.distributed:
-            device = torch.device("cuda", dist.local_rank)
-        elif device.index is None:
-            device = torch.device("cuda", torch.cuda.current_device())
-        torch.cuda.set_device(device)
-    return device
-
-
 # ----------------------------------------------------------------------------- metrics log
 
 
@@ -186,6 +97,7 @@ class MetricsLog:
         self._writer = None
         if tensorboard:
             try:
+                # lazy: tensorboard (optional: only with train.tensorboard)
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError:
                 raise ValueError(
@@ -251,8 +163,6 @@ class TrainResult:
 
 def build_network(config: ExperimentConfig) -> MVSModel:
     """The network of ``config``, initialised from ``train.seed`` (the global RNG is left as it was)."""
-    from mvg.models import build_model
-
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.train.seed)
         return build_model(
@@ -270,8 +180,6 @@ def with_init_options(config: ExperimentConfig, checkpoint: Mapping[str, Any]) -
     architecture, or the upstream-exact options of an imported network) become ``model.options``
     unless ``config`` names them, so a run started from the weights builds the network they fit.
     """
-    from mvg.models import model_class
-
     saved = checkpoint["model"].get("config") or {}
     defaults = {
         f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[operator]
@@ -354,7 +262,6 @@ def _process_group(dist: DistEnv, device: torch.device) -> Iterator[None]:
     if not dist.distributed:
         yield
         return
-    import torch.distributed as tdist
 
     created = not tdist.is_initialized()
     if created:
@@ -440,8 +347,6 @@ class _Trainer:
             )
             self.metrics_log.flush()
         if self.dist.distributed:
-            import torch.distributed as tdist
-
             tdist.barrier()
 
     def train_step(self, model: torch.nn.Module, batch: Mapping[str, Any], epoch: int) -> None:
@@ -476,13 +381,9 @@ class _Trainer:
 
     def run(self, progress: bool) -> None:
         """Epochs of the remaining steps, each from where the step count says it is."""
-        from tqdm import tqdm
-
         tc = self.config.train
         model: torch.nn.Module = self.net
         if self.dist.distributed:
-            from torch.nn.parallel import DistributedDataParallel
-
             model = DistributedDataParallel(self.net, device_ids=[self.device.index] if self.device.type == "cuda" else None)
         if self.dist.is_main:
             atomic_write_text(self.out / CONFIG_NAME, dump_config(self.config))
@@ -551,8 +452,6 @@ def train(
 
 
 def _mean_over_ranks(value: float, device: torch.device) -> float:
-    import torch.distributed as tdist
-
     tensor = torch.tensor([value], dtype=torch.float64, device=device)
     tdist.all_reduce(tensor)
     return float(tensor.item()) / tdist.get_world_size()
@@ -562,14 +461,10 @@ __all__ = [
     "CHECKPOINT_NAME",
     "CONFIG_NAME",
     "METRICS_NAME",
-    "DistEnv",
     "MetricsLog",
     "TrainResult",
-    "build_dataset",
     "build_network",
     "epoch_batches",
     "read_metrics",
-    "resolve_device",
-    "set_epoch",
     "train",
 ]

@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from mvg.baselines import BASELINES, BILATERAL_MVS, bilateral_fill, bilateral_prior, build_baseline, interpolate_hints, prior_hints
+from mvg.baselines import BASELINES, build_baseline
+from mvg.fills import BILATERAL_MVS, bilateral_batch_fill, interpolate_hints, plane_fill_map
+from mvg.hints import bilateral_fill
 from bilateral_reference import box_mean, fill_reference
 from mvg.cli import main
 from test_train import TINY_OPTIONS, VIEWS, make_tiny_scene
@@ -73,13 +75,13 @@ def test_interpolation_degenerate_hints() -> None:
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_baselines_have_the_call_interface_of_a_network(dtype) -> None:
     """``baseline(batch)`` on a collated batch: a sample with the plane's hints and one without."""
-    from mvg.models.guidenet import hint_prior
+    from mvg.fills import plane_fill
 
     hints, hull = _plane_hints()
     batch = {"hints": torch.from_numpy(np.stack([hints, np.zeros_like(hints)]))[:, None].to(dtype)}
     image = np.random.default_rng(3).random((3, HEIGHT, WIDTH))
     batch["images"] = torch.from_numpy(image)[None, None].expand(2, VIEWS, 3, HEIGHT, WIDTH).to(dtype)
-    fills = {"interpolation": interpolate_hints, "prior": prior_hints,
+    fills = {"interpolation": interpolate_hints, "prior": plane_fill_map,
              "bilateral": lambda h: bilateral_fill(h, image.astype(np.float32))}  # fmt: skip
     for name in BASELINES:
         baseline = build_baseline(name).eval()
@@ -92,7 +94,7 @@ def test_baselines_have_the_call_interface_of_a_network(dtype) -> None:
         assert not out["depth"][1].any(), name  # no hints: no depth
         np.testing.assert_allclose(out["depth"][0].numpy(), fills[name](hints), rtol=1e-6, err_msg=name)
     prior = build_baseline("prior")(batch)["depth"]
-    assert torch.equal(prior.float(), hint_prior(batch["hints"].float())[0][:, 0])  # the GuideNet prior, reused
+    assert torch.equal(prior.float(), plane_fill(batch["hints"].float())[0][:, 0])  # the GuideNet prior, reused
     # the prior of a plane: close on average (a window without three hints falls back to push-pull)
     assert float((prior[0] - torch.from_numpy(_plane()).to(dtype))[torch.from_numpy(hull)].abs().mean()) < 0.01
 
@@ -151,7 +153,7 @@ HINTS = ["--guidance", "fmvg", "--density", "0.05", "--views", str(VIEWS), "--se
 def test_eval_baseline_metrics_and_keys_match_a_checkpoint_run(workspace, tmp_path, capsys) -> None:
     from mvg.data.io import read_pfm
     from mvg.evaluate import data_config_for_baseline
-    from mvg.train import build_dataset
+    from mvg.data.datasets import build_dataset
 
     scene = workspace["scene"]
     runs = {}
@@ -258,7 +260,7 @@ def test_experiments_table2_uses_the_package_fills() -> None:
     try:
         import table2
 
-        assert table2.FILLS == {"interp": interpolate_hints, "prior": prior_hints}
+        assert table2.FILLS == {"interp": interpolate_hints, "prior": plane_fill_map}
     finally:
         sys.path.remove(experiments)
         for name in {"runner", "table2"} - loaded:  # as test_table2 expects to find them
@@ -411,4 +413,4 @@ def test_bilateral_fill_errors_name_the_argument() -> None:
     with pytest.raises(ValueError, match=r"guide: expected a depth map shaped like the hints \[4, 5\]"):
         bilateral_fill(hints, image, guide=hints[:3])
     with pytest.raises(ValueError, match=r"guide: expected \[1, 4, 5\] depth"):
-        bilateral_prior(torch.ones(1, 1, 4, 5), torch.zeros(1, 3, 4, 5), guide=torch.ones(1, 1, 4, 5))
+        bilateral_batch_fill(torch.ones(1, 1, 4, 5), torch.zeros(1, 3, 4, 5), guide=torch.ones(1, 1, 4, 5))

@@ -22,7 +22,7 @@ from mvg.config import from_dict, to_dict
 from mvg.models import build_model, model_from_config
 from mvg.models.blend import HintBlend, hint_density, window_fraction
 from mvg.models.fallback import select_samples
-from mvg.models.guidenet import hint_prior
+from mvg.fills import plane_fill
 from test_models_variance import build, make_batch, with_hints
 from test_train import TINY_OPTIONS, make_tiny_scene, tiny_config
 
@@ -81,7 +81,7 @@ def test_around_a_fallback_samples_without_hints_get_the_unguided_network() -> N
         index = torch.tensor([0, 2])
         clean = model.clean_hints(model.hints(batch))
         net = guided(select_samples({**batch, "hints": clean}, index, 3))["depth"]
-        prior = hint_prior(clean[index])[0][:, 0]
+        prior = plane_fill(clean[index])[0][:, 0]
         w = torch.sigmoid(torch.tensor(6.0))
         want = torch.exp(w * prior.log() + (1 - w) * net.log())
         torch.testing.assert_close(got["depth"][index], want, rtol=1e-4, atol=0)
@@ -90,7 +90,7 @@ def test_around_a_fallback_samples_without_hints_get_the_unguided_network() -> N
 
 @pytest.mark.parametrize("kind", ["plane", "bilateral", "bilateral_mvs"])
 def test_the_untrained_head_is_the_fixed_log_blend(kind: str) -> None:
-    from mvg.baselines import BILATERAL_MVS, bilateral_prior
+    from mvg.fills import BILATERAL_MVS, bilateral_batch_fill
 
     batch = make_batch(2, height=32, width=48, num_depths=16, hint_density=0.08)
     net = build("mvsnet", seed=0, guided=True, **OPTIONS).eval()
@@ -99,12 +99,12 @@ def test_the_untrained_head_is_the_fixed_log_blend(kind: str) -> None:
         got = model(batch)
         mvs = net(batch)["depth"]
     if kind == "plane":
-        prior = hint_prior(batch["hints"])[0][:, 0]
+        prior = plane_fill(batch["hints"])[0][:, 0]
     elif kind == "bilateral":
-        prior = bilateral_prior(batch["hints"], batch["images"][:, 0])[0][:, 0]
+        prior = bilateral_batch_fill(batch["hints"], batch["images"][:, 0])[0][:, 0]
     else:  # the network's depth guides the prior
-        prior = bilateral_prior(batch["hints"], batch["images"][:, 0], guide=mvs, **BILATERAL_MVS)[0][:, 0]
-        assert not torch.equal(prior, bilateral_prior(batch["hints"], batch["images"][:, 0], **BILATERAL_MVS)[0][:, 0])
+        prior = bilateral_batch_fill(batch["hints"], batch["images"][:, 0], guide=mvs, **BILATERAL_MVS)[0][:, 0]
+        assert not torch.equal(prior, bilateral_batch_fill(batch["hints"], batch["images"][:, 0], **BILATERAL_MVS)[0][:, 0])
     w = 1.0 / (1.0 + math.exp(-1.5))
     expected = torch.exp(w * prior.log() + (1 - w) * mvs.log())
     torch.testing.assert_close(got["depth"], expected, rtol=1e-5, atol=0)

@@ -227,7 +227,7 @@ def test_demo_with_packaged_checkpoints(workspace, tmp_path, monkeypatch, capsys
     unguided = tmp_path / "unguided"
     assert main(_train_args(workspace["scene"], unguided, workspace["config"], "--guidance", "none", "--iters", "1")) == 0
     (ckpts / "demo-none.pt").write_bytes((unguided / "last.pt").read_bytes())
-    monkeypatch.setattr("mvg.commands.reconstruct.checkpoint_dir", lambda: ckpts)
+    monkeypatch.setattr("mvg.packaged.checkpoint_dir", lambda: ckpts)
     capsys.readouterr()
     out = tmp_path / "demo"
     args = ["demo", "--out", str(out), "--height", str(HEIGHT), "--width", str(WIDTH), "--scene-views", str(VIEWS)]
@@ -293,7 +293,7 @@ def test_bad_input_is_one_clear_line(case, message, workspace, tmp_path, monkeyp
         "no_packaged_ckpt": ["demo", "--out", str(tmp_path / "demo")],
         "rgbd_without_poses": ["eval", "--ckpt", ckpt, "--data", scene, "--layout", "rgbd"],
     }[case]
-    monkeypatch.setattr("mvg.commands.reconstruct.checkpoint_dir", lambda: tmp_path / "empty")
+    monkeypatch.setattr("mvg.packaged.checkpoint_dir", lambda: tmp_path / "empty")
     capsys.readouterr()
     assert main(argv) == 2
     lines = _error_lines(capsys)

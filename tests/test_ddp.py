@@ -23,7 +23,9 @@ def _reference_step(config) -> tuple[dict[str, torch.Tensor], dict[str, torch.Te
     """``(parameters after the step, mean gradient, per-rank gradients)``, by parameter name."""
     from torch.utils.data import default_collate
 
-    from mvg.train import DistEnv, build_dataset, build_network, epoch_batches, set_epoch
+    from mvg.data.datasets import build_dataset, set_epoch
+    from mvg.device import DistEnv
+    from mvg.train import build_network, epoch_batches
 
     net = build_network(config)
     dataset = build_dataset(config.data, split="train")
@@ -77,7 +79,7 @@ def test_torchrun_two_cpu_processes_match_the_averaged_gradient_step(tmp_path):
 
 
 def test_dist_env_from_torchrun_variables(monkeypatch):
-    from mvg.train import DistEnv
+    from mvg.device import DistEnv
 
     monkeypatch.delenv("WORLD_SIZE", raising=False)
     assert DistEnv.from_environ() == DistEnv(0, 1, 0)

@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 import torch
 
-from mvg.evaluate import to_device
+from mvg.device import to_device
 from test_models_variance import build, make_batch
 
 META = torch.device("meta")

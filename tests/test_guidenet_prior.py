@@ -1,4 +1,4 @@
-"""GuideNet's opt-in ``output="prior"`` parametrisation: the dense hint prior (:func:`hint_prior`,
+"""GuideNet's opt-in ``output="prior"`` parametrisation: the dense hint prior (:func:`plane_fill`,
 :func:`push_pull_fill`, :func:`local_plane_fill`) on hand-built hint maps with known answers, and
 the network that predicts a bounded relative residual over it (exactly the prior at
 initialisation; the default ``"range"`` output unchanged)."""
@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from mvg.models import build_model, model_from_config
-from mvg.models.guidenet import GuideNet, hint_prior, local_plane_fill, push_pull_fill
+from mvg.fills import local_plane_fill, plane_fill, push_pull_fill
+from mvg.models.guidenet import GuideNet
 from test_models_variance import DEPTH_MAX, DEPTH_MIN, build, make_batch
 
 #: A cheap network for the tests (4 scales: H, W multiples of 8).
@@ -45,7 +46,7 @@ def test_constant_hints_fill_to_the_constant(density: float) -> None:
     mask = random_mask((2, 1, 24, 32), density, seed=1)
     mask[:, :, 5, 7] = True  # at least one hint per sample
     hints = torch.where(mask, torch.tensor(3.25), torch.tensor(0.0))
-    prior, has_hints = hint_prior(hints)
+    prior, has_hints = plane_fill(hints)
     assert has_hints.tolist() == [True, True]
     torch.testing.assert_close(prior, torch.full_like(prior, 3.25), rtol=1e-6, atol=0)
     torch.testing.assert_close(push_pull_fill(hints, mask), torch.full_like(prior, 3.25), rtol=1e-6, atol=0)
@@ -57,7 +58,7 @@ def test_a_planes_hints_fill_to_the_plane() -> None:
     depth = plane(32, 40)
     mask = random_mask(depth.shape, 0.05, seed=2)
     hints = torch.where(mask, depth, torch.zeros_like(depth))
-    prior, _ = hint_prior(hints)
+    prior, _ = plane_fill(hints)
     error = (prior - depth).abs()[0, 0]
     # Measured: mean 0.0035 (0.17 at worst, in a corner that only one or two hints reach), at most
     # 0.012 away from the border (depths 2-3.8); push-pull: mean 0.032.
@@ -74,7 +75,7 @@ def test_prior_keeps_hints_and_stays_within_their_range() -> None:
     hints = torch.rand(2, 1, 16, 24, generator=gen, dtype=torch.float64) * 4 + 1
     mask = random_mask(hints.shape, 0.1, seed=4)
     hints = torch.where(mask, hints, torch.zeros_like(hints))
-    prior, _ = hint_prior(hints)
+    prior, _ = plane_fill(hints)
     assert torch.equal(prior[mask], hints[mask])
     for b in range(2):
         sample = hints[b][mask[b]]
@@ -88,25 +89,25 @@ def test_empty_and_invalid_hints() -> None:
     mask = random_mask(depth.shape, 0.1, seed=5)
     hints = torch.where(mask, depth, torch.zeros_like(depth))
     hints[1] = 0.0
-    alone, _ = hint_prior(hints[:1])
-    prior, has_hints = hint_prior(hints)
+    alone, _ = plane_fill(hints[:1])
+    prior, has_hints = plane_fill(hints)
     assert has_hints.tolist() == [True, False, True]
     assert torch.equal(prior[1], torch.zeros_like(prior[1]))
     assert torch.equal(prior[0], alone[0])
     junk = hints.clone()
     pick = torch.randint(0, 3, hints.shape, generator=torch.Generator().manual_seed(9))
     junk[~mask] = torch.tensor([float("nan"), float("inf"), -1.0])[pick[~mask]]
-    assert torch.equal(hint_prior(junk)[0], prior)
+    assert torch.equal(plane_fill(junk)[0], prior)
 
 
 def test_prior_dtype_device_and_no_gradient() -> None:
     depth = plane(16, 24, torch.float64).requires_grad_(True)
     mask = random_mask(depth.shape, 0.1, seed=6)
     hints = torch.where(mask, depth, torch.zeros_like(depth))
-    prior, has_hints = hint_prior(hints)
+    prior, has_hints = plane_fill(hints)
     assert prior.dtype == torch.float64 and prior.device == hints.device and not prior.requires_grad
     assert has_hints.dtype == torch.bool and has_hints.device == hints.device
-    prior32, _ = hint_prior(hints.detach().float())
+    prior32, _ = plane_fill(hints.detach().float())
     assert prior32.dtype == torch.float32
     # float32 agrees with float64 up to the conditioning of the few near-collinear local fits
     # (measured: 0.2 % at worst and 1.4e-4 on average; 29 of 384 pixels differ by more than 1e-4,
@@ -126,7 +127,7 @@ def test_prior_dtype_device_and_no_gradient() -> None:
 )
 def test_prior_rejects_bad_input(hints, kwargs, error, message) -> None:
     with pytest.raises(error, match=message):
-        hint_prior(hints, **kwargs)
+        plane_fill(hints, **kwargs)
 
 
 # --------------------------------------------------------------------------- the network
@@ -147,7 +148,7 @@ def test_zero_initialised_model_outputs_exactly_the_prior(dtype: torch.dtype, ti
         {**tiny_batch, "images": tiny_batch["images"].to(dtype), "hints": tiny_batch["hints"].to(dtype)}
     )
     out = model(batch)
-    prior, _ = hint_prior(batch["hints"])
+    prior, _ = plane_fill(batch["hints"])
     expected = prior[0, 0].clamp(DEPTH_MIN, DEPTH_MAX)
     assert out["depth"].dtype == dtype and out["prior"].dtype == dtype
     assert torch.equal(out["depth"], out["prior"])

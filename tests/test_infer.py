@@ -100,7 +100,7 @@ def test_batches_keep_float64_poses_off_a_device_without_float64() -> None:
     """``to_device`` moves a batch's tensors, but leaves its float64 ones (``ref_cam_from_world``,
     read by fusion on the CPU) where they are for Apple's ``mps``, which has no float64 (nothing is
     moved there: the batch holds only float64 tensors, so this runs on any machine)."""
-    from mvg.evaluate import holds_float64, to_device
+    from mvg.device import holds_float64, to_device
 
     pose = torch.eye(4, dtype=torch.float64)[None] * 5.0e6
     moved = to_device({"ref_cam_from_world": pose, "views": [pose]}, torch.device("mps"))

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from mvg.baselines import interpolate_hints
+from mvg.fills import interpolate_hints
 from mvg.checkpoint import load_checkpoint, load_model
 from mvg.evaluate import depth_metrics
 from mvg.models.blend import HintBlend

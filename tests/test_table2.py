@@ -64,4 +64,4 @@ def test_fills_on_a_plane(table2) -> None:
         errors[name] = np.abs(dense - depth)
     assert errors["interp"][inner].max() < 1e-4
     assert errors["prior"].mean() < 0.005 and errors["prior"][inner].max() < 0.1
-    assert np.array_equal(table2.prior_hints(np.zeros((8, 8), np.float32)), np.zeros((8, 8), np.float32))
+    assert np.array_equal(table2.plane_fill_map(np.zeros((8, 8), np.float32)), np.zeros((8, 8), np.float32))

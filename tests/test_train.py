@@ -109,7 +109,8 @@ def test_bad_overrides():
 
 
 def test_epoch_batches_partition_a_seeded_permutation():
-    from mvg.train import DistEnv, epoch_batches
+    from mvg.device import DistEnv
+    from mvg.train import epoch_batches
 
     data = list(range(11))
     one = epoch_batches(data, epoch=0, batch_size=2, seed=5, dist=DistEnv())

@@ -18,6 +18,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from mvg.checkpoint import save_checkpoint
+from mvg.compose import blend_from_checkpoint, blend_run_config
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The arguments of ``mvg blend``."""
@@ -26,15 +29,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=16, help="base channels of the blend head's U-Net (a multiple of 4)")
     parser.add_argument("--levels", type=int, default=4, help="stride-2 levels of the blend head's U-Net")
     parser.add_argument("--prior", choices=["plane", "bilateral", "bilateral_mvs"], default="plane",
-                        help="the hints' dense prior (mvg.models.blend.PRIORS): local plane fits; plane fits weighted "
+                        help="the hints' dense prior (mvg.models.blend.BLEND_FILLS): local plane fits; plane fits weighted "
                              "by colour similarity; the same weighted also by similarity in the network's depth")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
     """Write the blend checkpoint; print where it is."""
-    from mvg.checkpoint import save_checkpoint
-    from mvg.models.blend import blend_from_checkpoint, blend_run_config
-
     model, ckpt = blend_from_checkpoint(args.network, width=args.width, levels=args.levels, prior=args.prior)
     config = blend_run_config(ckpt.get("config"), model, args.out.with_suffix(""))
     path = save_checkpoint(args.out, model, config=config, extra={"blend_of": str(args.network)})

@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from mvg.checkpoint import load_model
 from mvg.commands.eval import add_data_arguments, data_config
 from mvg.commands.reconstruct import (
-    DEMO_CHECKPOINTS,
     ScenePrediction,
     add_fusion_arguments,
     check_scene,
@@ -37,10 +37,17 @@ from mvg.commands.reconstruct import (
     finite_json,
     fusion_config,
     gt_cloud,
-    packaged_checkpoint,
     predict_scene,
     prediction_depth_metrics,
 )
+from mvg.data.datasets import build_dataset
+from mvg.data.synth import generate_scene, write_scene
+from mvg.device import resolve_device
+from mvg.evaluate import format_comparison
+from mvg.fsutil import atomic_write_text
+from mvg.fusion import fuse_depth_maps, write_ply
+from mvg.packaged import DEMO_CHECKPOINTS, packaged_checkpoint
+from mvg.viz import comparison_panel, save_png
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +68,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _print_results(depth: dict[str, dict[str, float]] | None, cloud: dict[str, dict[str, float]] | None) -> None:
-    from mvg.evaluate import format_comparison
-
     if depth is not None:
         print("depth metrics over all valid-GT pixels (abs thresholds in scene units)")
         print(format_comparison(depth))
@@ -90,7 +95,6 @@ def _scene(args: argparse.Namespace) -> Path:
     """``--scene``, or a generated scene written to ``OUT/scene``."""
     if args.scene is not None:
         return args.scene
-    from mvg.data.synth import generate_scene, write_scene
 
     scene_dir = args.out / "scene"
     log.info("generating a %dx%d scene with %d views into %s", args.height, args.width, args.scene_views, scene_dir)
@@ -112,8 +116,6 @@ def _all_metrics(predictions: dict[str, ScenePrediction], clouds: dict[str, Any]
 
 
 def _write_panels(guided: ScenePrediction, unguided: ScenePrediction, folder: Path) -> None:
-    from mvg.viz import comparison_panel, save_png
-
     for view_id, view in guided.views.items():
         lo, hi = guided.depth_range[view_id]
         hints = guided.hints[view_id] if guided.hints[view_id] is not None else np.zeros_like(view.depth)
@@ -125,11 +127,6 @@ def _write_panels(guided: ScenePrediction, unguided: ScenePrediction, folder: Pa
 
 def run(args: argparse.Namespace) -> int:
     """Generate (or read) the scene, run both networks, fuse, draw, print."""
-    from mvg.checkpoint import load_model
-    from mvg.fsutil import atomic_write_text
-    from mvg.fusion import fuse_depth_maps, write_ply
-    from mvg.train import build_dataset, resolve_device
-
     fusion = fusion_config(args)
     ckpts = _checkpoints(args)  # fail before any work
     out: Path = args.out

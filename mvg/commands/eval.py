@@ -24,6 +24,17 @@ import math
 from pathlib import Path
 from typing import Any
 
+import torch
+from torch.utils.data import DataLoader, Subset
+
+from mvg.baselines import BASELINES, HintBaseline, build_baseline
+from mvg.checkpoint import load_model
+from mvg.config import parse_assignment
+from mvg.data.datasets import build_dataset
+from mvg.device import resolve_device
+from mvg.evaluate import data_config_for_baseline, data_config_for_checkpoint, evaluate, format_table
+from mvg.fsutil import atomic_write_text
+
 log = logging.getLogger(__name__)
 
 
@@ -67,8 +78,7 @@ def layout_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def add_baseline_argument(parser: argparse.ArgumentParser, when: str) -> None:
-    """``--baseline NAME`` (``eval`` and ``reconstruct``): a no-network baseline of :mod:`mvg.baselines`
-    (not imported here: it imports torch, and building the parser must not)."""
+    """``--baseline NAME`` (``eval`` and ``reconstruct``): a no-network baseline of :mod:`mvg.baselines`."""
     parser.add_argument(
         "--baseline", default=None, metavar="NAME",
         help=f"{when}: the hints filled without a network, 'interpolation' (linear over their Delaunay "
@@ -80,8 +90,6 @@ def add_baseline_argument(parser: argparse.ArgumentParser, when: str) -> None:
 
 def _data_overrides(args: argparse.Namespace, **extra) -> dict:
     """The DataConfig fields the command line sets (None = not given)."""
-    from mvg.config import parse_assignment
-
     options = dict(parse_assignment(text) for text in args.data_option)
     return {
         "guidance": args.guidance,
@@ -96,15 +104,11 @@ def _data_overrides(args: argparse.Namespace, **extra) -> dict:
 
 def data_config(args: argparse.Namespace, checkpoint: dict, root: Path, **extra):
     """The DataConfig of the command line for ``checkpoint`` (see ``data_config_for_checkpoint``)."""
-    from mvg.evaluate import data_config_for_checkpoint
-
     return data_config_for_checkpoint(checkpoint, root, **_data_overrides(args, **extra))
 
 
 def baseline_data_config(args: argparse.Namespace, baseline: str, root: Path, **extra):
     """The DataConfig of the command line for a baseline (see ``data_config_for_baseline``)."""
-    from mvg.evaluate import data_config_for_baseline
-
     return data_config_for_baseline(baseline, root, **_data_overrides(args, **extra))
 
 
@@ -118,9 +122,6 @@ def predictor_data_config(args: argparse.Namespace, model, checkpoint: dict | No
 def load_predictor(args: argparse.Namespace, device, *, default_ckpt: Path | None = None):
     """``(model, checkpoint)`` of ``--ckpt``, or ``(baseline, None)`` of ``--baseline`` (one of the
     two; ``default_ckpt`` when neither is given, an error when it is None)."""
-    from mvg.baselines import BASELINES, build_baseline
-    from mvg.checkpoint import load_model
-
     if args.baseline is not None:
         if args.ckpt is not None:
             raise ValueError(f"--ckpt/--baseline: give a checkpoint or a baseline, not both (got {args.ckpt} and {args.baseline!r})")
@@ -135,8 +136,6 @@ def load_predictor(args: argparse.Namespace, device, *, default_ckpt: Path | Non
 
 def is_baseline(model) -> bool:
     """Whether ``model`` is a no-network baseline of :mod:`mvg.baselines`."""
-    from mvg.baselines import HintBaseline
-
     return isinstance(model, HintBaseline)
 
 
@@ -148,9 +147,6 @@ def describe(model, data) -> str:
 
 def make_loader(dataset, *, batch_size: int = 1, workers: int = 0):
     """A sequential DataLoader (evaluation order = dataset order)."""
-    import torch
-    from torch.utils.data import DataLoader
-
     if batch_size < 1 or workers < 0:
         raise ValueError(f"batch_size/workers: expected >= 1 and >= 0, got {batch_size} and {workers}")
     return DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers, generator=torch.Generator())
@@ -158,10 +154,6 @@ def make_loader(dataset, *, batch_size: int = 1, workers: int = 0):
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate; print the table; optionally write JSON and predictions."""
-    from mvg.evaluate import evaluate, format_table
-    from mvg.fsutil import atomic_write_text
-    from mvg.train import build_dataset, resolve_device
-
     device = resolve_device(args.device)
     model, checkpoint = load_predictor(args, device)
     extra = {**layout_overrides(args), "split": args.split}
@@ -177,7 +169,6 @@ def run(args: argparse.Namespace) -> int:
     if args.limit is not None:
         if args.limit < 1:
             raise ValueError(f"limit: expected >= 1 samples, got {args.limit}")
-        from torch.utils.data import Subset
 
         samples = Subset(dataset, range(min(args.limit, len(dataset))))
     loader = make_loader(samples, batch_size=args.batch_size, workers=args.workers)

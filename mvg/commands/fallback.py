@@ -17,6 +17,9 @@ import argparse
 import logging
 from pathlib import Path
 
+from mvg.checkpoint import save_checkpoint
+from mvg.compose import fallback_from_checkpoints, fallback_run_config
+
 log = logging.getLogger(__name__)
 
 
@@ -29,9 +32,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Write the combined checkpoint; print where it is."""
-    from mvg.checkpoint import save_checkpoint
-    from mvg.models.fallback import fallback_from_checkpoints, fallback_run_config
-
     model, guided = fallback_from_checkpoints(args.guided, args.unguided)
     extra = {"fallback_of": {"guided": str(args.guided), "unguided": str(args.unguided)}}
     config = fallback_run_config(guided.get("config"), model, args.out.with_suffix(""))

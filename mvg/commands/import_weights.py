@@ -17,13 +17,13 @@ import argparse
 import logging
 from pathlib import Path
 
+from mvg.weights import FORMATS, import_weights, write_imported
+
 log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The arguments of ``mvg import-weights``."""
-    from mvg.weights import FORMATS
-
     parser.add_argument("--format", required=True, choices=sorted(FORMATS), help="the upstream repository's format")
     parser.add_argument("--ckpt", type=Path, required=True, help="the upstream checkpoint file")
     parser.add_argument("--out", type=Path, required=True, help="mvg checkpoint to write (atomically)")
@@ -37,8 +37,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Convert, write, and print what was written."""
-    from mvg.weights import import_weights, write_imported
-
     model = import_weights(args.ckpt, args.format, guided=args.guided, trust_pickle=args.trust_pickle)
     path = write_imported(model, args.out, source=args.ckpt, format=args.format)
     count = sum(t.numel() for t in model.state_dict().values())

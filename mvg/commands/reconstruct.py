@@ -27,44 +27,28 @@ import json
 import logging
 import math
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from mvg.commands.eval import add_baseline_argument, add_data_arguments, add_layout_arguments, layout_overrides
 from mvg.commands.eval import load_predictor, make_loader, predictor_data_config
+from mvg.data.datasets import build_dataset, rank_sources_by_pose
+from mvg.device import resolve_device
+from mvg.errors import DataError
+from mvg.evaluate import DepthMetrics, predict, save_prediction
+from mvg.fsutil import atomic_write_text
+from mvg.fusion import FusionConfig, fuse_depth_maps, pairs_from_file, views_from_batch, write_ply
+from mvg.geometry import depth_to_points
+from mvg.packaged import DEMO_CHECKPOINTS, packaged_checkpoint
+from mvg.viz import colorize_depth, save_png
 
 log = logging.getLogger(__name__)
 
-DEMO_CHECKPOINTS = {"none": "demo-none.pt", "fmvg": "demo-fmvg.pt"}
-
-
-def checkpoint_dir() -> Path:
-    """The folder of the checkpoints shipped with mvg (package data ``mvg/checkpoints/``)."""
-    return Path(str(resources.files("mvg").joinpath("checkpoints")))
-
-
-def packaged_checkpoint(name: str, *, option: str = "--ckpt") -> Path:
-    """Path of a checkpoint shipped in ``mvg/checkpoints/``; a clear error when it is missing.
-
-    ``option`` names the flag that gives a checkpoint instead (for the message).
-    """
-    from mvg.errors import CheckpointError
-
-    path = checkpoint_dir() / name
-    if not path.is_file():
-        raise CheckpointError(
-            f"{path}: packaged checkpoint not found (this mvg install ships without it; "
-            f"train one with `mvg train` and pass {option} CKPT, or reinstall mvg)"
-        )
-    return path
-
 
 def add_fusion_arguments(parser: argparse.ArgumentParser) -> None:
-    from mvg.fusion import FusionConfig
-
     d = FusionConfig()
     group = parser.add_argument_group("fusion (geometric consistency)")
     group.add_argument("--min-views", type=int, default=d.min_consistent_views, help="consistent source views needed")
@@ -76,8 +60,6 @@ def add_fusion_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def fusion_config(args: argparse.Namespace):
-    from mvg.fusion import FusionConfig
-
     return FusionConfig(
         max_reproj_error=args.max_reproj_error,
         max_rel_depth_error=args.max_rel_depth_error,
@@ -123,9 +105,6 @@ def choose_hint_source(args: argparse.Namespace, scene: Path) -> None:
 
 def check_scene(scene: Path) -> dict[int, list[int]]:
     """The scene's view pairs; a clear error when it is not a multi-view scene."""
-    from mvg.errors import DataError
-    from mvg.fusion import pairs_from_file
-
     if not scene.is_dir():
         raise DataError(scene, "scene folder not found")
     pair_file = scene / "pair.txt"
@@ -142,8 +121,6 @@ def fusion_pairs(dataset: Any) -> dict[int, list[int]]:
     """The sources the fusion checks for each reference of an RGB-D sequence ``dataset``: the
     sample's own, then every other frame within 45 degrees of its axis, nearest first
     (:func:`mvg.data.datasets.rank_sources_by_pose`), as a ``pair.txt`` lists up to 10."""
-    from mvg.data.datasets import rank_sources_by_pose
-
     ranked = rank_sources_by_pose(np.linalg.inv(dataset.cam_from_world))
     pairs = {}
     for sample in dataset.samples:
@@ -154,9 +131,6 @@ def fusion_pairs(dataset: Any) -> dict[int, list[int]]:
 
 def predict_scene(model: Any, dataset: Any, *, device: Any, workers: int = 0) -> ScenePrediction:
     """Run ``model`` on every sample (reference view) of a one-scene ``dataset``."""
-    from mvg.evaluate import predict
-    from mvg.fusion import views_from_batch
-
     out = ScenePrediction()
     loader = make_loader(dataset, batch_size=1, workers=workers)
     for batch, outputs in predict(model, loader, device=device, amp=getattr(device, "type", "") == "cuda", desc=model.name):
@@ -172,11 +146,6 @@ def predict_scene(model: Any, dataset: Any, *, device: Any, workers: int = 0) ->
 
 def save_predictions(prediction: ScenePrediction, out: Path) -> None:
     """``out/depth_est``, ``out/confidence`` (PFM) and ``out/pictures`` (turbo PNG) per view."""
-    import torch
-
-    from mvg.evaluate import save_prediction
-    from mvg.viz import colorize_depth, save_png
-
     for view_id, view in prediction.views.items():
         depth = torch.from_numpy(view.depth)
         conf = torch.from_numpy(view.confidence) if view.confidence is not None else torch.ones_like(depth)
@@ -187,10 +156,6 @@ def save_predictions(prediction: ScenePrediction, out: Path) -> None:
 
 def gt_cloud(prediction: ScenePrediction) -> np.ndarray | None:
     """``[N,3]`` world points of every view's GT depth (None if a view has no GT)."""
-    import torch
-
-    from mvg.geometry import depth_to_points
-
     clouds = []
     for view_id, gt in prediction.gt.items():
         if gt is None:
@@ -207,8 +172,6 @@ def gt_cloud(prediction: ScenePrediction) -> np.ndarray | None:
 
 def prediction_depth_metrics(prediction: ScenePrediction) -> dict[str, float] | None:
     """Depth metrics (:class:`mvg.evaluate.DepthMetrics`) over every view, None without GT."""
-    from mvg.evaluate import DepthMetrics
-
     acc = DepthMetrics()
     for view_id, view in prediction.views.items():
         gt = prediction.gt[view_id]
@@ -223,6 +186,7 @@ def cloud_metrics(points: np.ndarray, reference: np.ndarray) -> dict[str, float]
     distances capped at 10 % and the F-score threshold at 1 % of the scene's size (the median
     distance of the reference points to their centroid), so any scene unit works; ``scale`` is
     that size."""
+    # lazy: scipy (only the point-cloud metrics need it)
     from mvg.pointcloud import accuracy_completeness
 
     scale = float(np.median(np.linalg.norm(reference - reference.mean(0), axis=1)))
@@ -241,9 +205,6 @@ def finite_json(value: Any) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     """Predict, fuse, write the PLY; print the number of points."""
-    from mvg.fusion import fuse_depth_maps, write_ply
-    from mvg.train import build_dataset, resolve_device
-
     fusion = fusion_config(args)
     rgbd = args.layout == "rgbd"
     pairs = None if rgbd else check_scene(args.scene)
@@ -270,8 +231,6 @@ def run(args: argparse.Namespace) -> int:
 def _write_metrics(path: Path, scene: Path, prediction: ScenePrediction, points: np.ndarray) -> None:
     """``path``: the scene's depth metrics and the fused cloud's accuracy/completeness against the
     GT depth of all views (null where the scene has no GT depth)."""
-    from mvg.fsutil import atomic_write_text
-
     reference = gt_cloud(prediction)
     if reference is not None and len(reference):
         log.info("cloud metrics: nearest neighbours of %d fused and %d GT points", len(points), len(reference))

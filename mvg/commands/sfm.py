@@ -15,6 +15,9 @@ import argparse
 import math
 from pathlib import Path
 
+from mvg.extras import require
+from mvg.sfm import CAMERA_MODELS, MATCHERS, SfmOptions, sfm_scene_from_colmap, sfm_scene_from_images
+
 
 def _positive_int(text: str) -> int:
     value = int(text)
@@ -32,8 +35,6 @@ def _positive_float(text: str) -> float:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The arguments of ``mvg sfm``."""
-    from mvg.sfm import CAMERA_MODELS, MATCHERS, SfmOptions
-
     default = SfmOptions()
     parser.add_argument("--images", type=Path, required=True, help="folder with the photos (png, jpg, tif, bmp)")
     parser.add_argument("--out", type=Path, required=True, help="scene folder to write (MVSNet layout)")
@@ -72,7 +73,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _options(args: argparse.Namespace):  # -> mvg.sfm.SfmOptions
-    from mvg.sfm import SfmOptions
 
     return SfmOptions(
         camera_model=args.camera_model,
@@ -97,9 +97,6 @@ def run(args: argparse.Namespace) -> int:
     Without pycolmap it raises :class:`mvg.errors.MissingDependencyError` (``mvg sfm: error: ...``,
     exit status 2) before anything is written.
     """
-    from mvg.extras import require
-    from mvg.sfm import sfm_scene_from_colmap, sfm_scene_from_images
-
     require("pycolmap", extra="sfm", command="mvg sfm")
 
     options = _options(args)

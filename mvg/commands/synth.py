@@ -14,6 +14,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from mvg.data.io import read_scene_list
+from mvg.data.synth import write_synth_dataset
+
 
 def _positive(text: str) -> int:
     value = int(text)
@@ -35,9 +38,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Generate the scenes; print where they are."""
-    from mvg.data.io import read_scene_list
-    from mvg.data.synth import write_synth_dataset
-
     folders = write_synth_dataset(
         args.out, num_scenes=args.scenes, num_views=args.views, height=args.height, width=args.width,
         seed=args.seed, camera_path=args.camera_path, progress=True,

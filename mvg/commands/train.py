@@ -21,6 +21,14 @@ import logging
 from pathlib import Path
 from typing import Any
 
+import yaml
+
+from mvg.checkpoint import load_checkpoint
+from mvg.config import ExperimentConfig, apply_overrides, from_dict, load_config, parse_assignment
+from mvg.device import DistEnv
+from mvg.errors import CheckpointError
+from mvg.train import CHECKPOINT_NAME, train
+
 log = logging.getLogger(__name__)
 
 # flag dest -> dotted config key
@@ -104,10 +112,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _file_overrides(path: Path) -> dict[str, Any]:
     """The settings a YAML file names, as dotted keys (checked by :func:`mvg.config.load_config`)."""
-    import yaml
-
-    from mvg.config import load_config
-
     load_config(path)  # validates types, names and values, with the file in the message
     data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
     return {f"{section}.{key}": value for section, values in data.items() for key, value in (values or {}).items()}
@@ -115,11 +119,6 @@ def _file_overrides(path: Path) -> dict[str, Any]:
 
 def build_config(args: argparse.Namespace) -> tuple[Any, str | Path | bool | None]:
     """The :class:`mvg.config.ExperimentConfig` of the command line, and the resume target."""
-    from mvg.checkpoint import load_checkpoint
-    from mvg.config import ExperimentConfig, apply_overrides, from_dict, parse_assignment
-    from mvg.errors import CheckpointError
-    from mvg.train import CHECKPOINT_NAME
-
     overrides: dict[str, Any] = {} if args.config is None else _file_overrides(args.config)
     overrides.update(parse_assignment(text) for text in args.set)
     for dest, key in _FLAG_KEYS.items():
@@ -144,8 +143,6 @@ def build_config(args: argparse.Namespace) -> tuple[Any, str | Path | bool | Non
 
 def run(args: argparse.Namespace) -> int:
     """Train; print where the checkpoint is."""
-    from mvg.train import DistEnv, train
-
     config, resume = build_config(args)
     if not config.data.root:
         raise ValueError("data: expected --data DIR (a scene folder or dataset root) or data.root in --config")

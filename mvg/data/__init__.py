@@ -12,6 +12,7 @@ The datasets (and torch) are imported on first use, so ``import mvg.data.synth``
 
 from __future__ import annotations
 
+import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -22,8 +23,6 @@ _LAZY = {"MVSDataset": "mvg.data.datasets", "RGBDSequenceDataset": "mvg.data.dat
 
 def __getattr__(name: str) -> Any:
     if name in _LAZY:
-        import importlib
-
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'mvg.data' has no attribute {name!r}")
 

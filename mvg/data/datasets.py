@@ -29,8 +29,10 @@ from mvg.data.sample import (
     HINT_AUGMENT_STREAM, JITTER_STREAM, NUM_DEPTHS, RANGE_MARGIN, RANGE_PERCENTILES, SOURCE_SAMPLING_STREAM, HintAugment,
     HintOptions, RawView, build_sample, depth_range_from,
 )  # fmt: skip
+from mvg.config import DataConfig
 from mvg.data.scenes import DTUTrainScan, MVSNetScene, discover, load_dtu_train
 from mvg.errors import DataError
+from mvg.hints import derive_seed
 
 log = logging.getLogger(__name__)
 
@@ -120,8 +122,6 @@ class _ViewDataset(Dataset):
         self.epoch = _check_int("epoch", epoch, 0)
 
     def _seed(self, index: int, *streams: int, fixed: bool = False) -> int:
-        from mvg.hints import derive_seed
-
         return int(derive_seed(self.seed, 0 if fixed else self.epoch, index, *streams))
 
     def __len__(self) -> int:
@@ -568,12 +568,55 @@ class RGBDSequenceDataset(_ViewDataset):
         return self._finish(index, views, self.name, depth_range)
 
 
+def build_dataset(data: DataConfig, *, split: str | None = None) -> MVSDataset | RGBDSequenceDataset:
+    """The dataset a :class:`DataConfig` describes.
+
+    ``split`` is used when ``data.split`` is None and the root has that list (``train.txt``...):
+    training passes ``"train"`` so that a dataset root's val/test scenes stay out of training.
+
+    ``layout="mvsnet"``: :class:`mvg.data.MVSDataset`; ``"rgbd"``: :class:`mvg.data.RGBDSequenceDataset`.
+    """
+    root = Path(data.root)
+    if not data.root:
+        raise ValueError("data.root: expected a scene folder or dataset root, got nothing (use --data DIR)")
+    if not root.exists():
+        raise DataError(root, "data folder not found")
+    common: dict[str, Any] = {
+        "guidance": data.guidance,
+        "density": data.density,
+        "num_views": data.num_views,
+        "seed": data.seed,
+        **data.options,
+    }
+    if data.layout == "rgbd":
+        if data.poses is None:
+            raise ValueError("poses: the rgbd layout needs the pose file's convention (--poses cam_from_world or world_from_cam)")
+        if data.hint_source != "gt":
+            raise ValueError(f"hint_source: the rgbd layout samples hints from its depth maps, got {data.hint_source!r}")
+        return RGBDSequenceDataset(root, poses=data.poses, depth_scale=data.depth_scale, **common)
+    if data.split is None and split is not None and not (root / f"{split}.txt").is_file():
+        split = None
+    return MVSDataset(root, split=data.split or split, hint_source=data.hint_source, **common)
+
+
+def set_epoch(dataset: Any, epoch: int) -> None:
+    """Tell a dataset (or a Subset / ConcatDataset of them) which epoch is drawn."""
+    if hasattr(dataset, "set_epoch"):
+        dataset.set_epoch(epoch)
+    for inner in getattr(dataset, "datasets", ()):  # ConcatDataset
+        set_epoch(inner, epoch)
+    if hasattr(dataset, "dataset"):  # Subset
+        set_epoch(dataset.dataset, epoch)
+
+
 __all__ = [
     "POSE_CONVENTIONS",
     "SOURCE_SAMPLING",
     "MVSDataset",
     "RGBDSequenceDataset",
     "SampleRef",
+    "build_dataset",
     "rank_sources_by_pose",
     "select_sources_by_pose",
+    "set_epoch",
 ]

@@ -16,10 +16,13 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.data import get_worker_info
 
+from mvg import hints as hint_core
 from mvg.data.io import SparsePoints
 from mvg.data.transforms import ViewTransform, color_jitter, fit_transform, rasterize_points, resample_depth, resample_image, stage_pyramid
 from mvg.errors import DataError
+from mvg.models.common import uniform_hypotheses
 
 GUIDANCE_MODES = ("none", "g", "mvg", "fmvg")
 HINT_SOURCES = ("gt", "sfm")
@@ -243,7 +246,6 @@ def make_hints(
     """
     if not options.guided:
         return np.zeros((1, transform.height, transform.width), np.float32)
-    from mvg import hints as hint_core
 
     maps = _hint_maps(views, transform, depths, options)
     if options.source == "gt":
@@ -312,8 +314,6 @@ def poses_from_reference(cam_from_world: np.ndarray) -> tuple[torch.Tensor, torc
 
 def depth_hypotheses(depth_min: float, depth_max: float, num_depths: int) -> torch.Tensor:
     """``[D]`` float32 planes ``depth_min + i (depth_max - depth_min) / D`` (``depth_max`` excluded)."""
-    from mvg.models.common import uniform_hypotheses
-
     bounds = torch.tensor([[depth_min], [depth_max]], dtype=torch.float64)
     return uniform_hypotheses(bounds[0], bounds[1], num_depths)[0].to(torch.float32)
 
@@ -356,7 +356,6 @@ def build_sample(
     need = len(views) if hints.guided and hints.needs_all_views and hints.source == "gt" else 1
     depths = [resample_depth(v.depth, transform) if (v.depth is not None and k < need) else None for k, v in enumerate(views)]
     ref_depth = depths[0] if depths[0] is not None else np.zeros((transform.height, transform.width), np.float32)
-    from torch.utils.data import get_worker_info
 
     threads = 1 if get_worker_info() is not None else None
     hint_map = make_hints(views, transform, depths, intrinsics, cam_from_world, hints.for_sample(hint_rng), hint_seed, threads)

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from mvg.data.io import ViewPair, write_cam_file, write_image, write_pair_file, write_pfm, write_scene_list
 from mvg.data.splits import split_scenes
@@ -668,8 +669,6 @@ def write_synth_dataset(
     at least one each from 3 scenes on); empty lists are not written. Scene ``k`` depends only on
     ``(seed, k)``. ``progress`` shows a tqdm bar (on a terminal). Returns the scene folders.
     """
-    from tqdm import tqdm
-
     if isinstance(num_scenes, bool) or not isinstance(num_scenes, int) or num_scenes < 1:
         raise ValueError(f"num_scenes: expected an integer >= 1, got {num_scenes!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:

@@ -102,20 +102,3 @@ class MVSModel(nn.Module, abc.ABC):
 
 
 __all__ = ["MVSModel", "check_batch"]
-
-
-def wrapper_run_config(
-    inner_run: Mapping[str, Any] | None, model: MVSModel, out: Any, *, freeze: list[str]
-) -> dict[str, Any] | None:
-    """The training config (:func:`mvg.config.to_dict` form) of a model that wraps trained networks
-    (a fallback, a blend): the inner network's run (``inner_run``; its data describe the hints) with
-    the model replaced by ``model``, the submodules ``freeze`` frozen, and ``out`` as the run folder
-    (not the inner run's, so training from it never overwrites that run's checkpoints)."""
-    if inner_run is None:
-        return None
-    run = {k: dict(v) if isinstance(v, Mapping) else v for k, v in inner_run.items()}
-    spec = model.config_dict()
-    run["model"] = {**run.get("model", {}), "name": spec["name"], "options": spec["config"]}
-    run["train"] = {**run.get("train", {}), "freeze": list(freeze), "out": str(out)}
-    return run
-

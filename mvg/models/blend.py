@@ -1,7 +1,7 @@
 """A guided MVS network and the dense prior of its own hints, blended per pixel by a learned head.
 
 Dense exact hints make depth mostly a completion problem: on indoor RGB-D frames the hints' dense
-prior (:func:`mvg.models.guidenet.hint_prior`, local plane fits) is already better than any MVS
+prior (:func:`mvg.fills.plane_fill`, local plane fits) is already better than any MVS
 network trained here, and an MVS network earns its place where the prior is weak: far from every
 hint, across depth edges, when the hints are sparse or wrong. :class:`HintBlend` holds one trained
 MVS network (``network``, guided or not) and does, per sample:
@@ -26,9 +26,9 @@ MVS network (``network``, guided or not) and does, per sample:
 A sample without hints gets the network's outputs untouched (``w = 0, r = 0``): with the network's
 own no-hint behaviour, the blend is exactly that network then.
 
-Build one around a trained checkpoint with :func:`blend_from_checkpoint` (``mvg blend`` on the
-command line) and train the head with the network frozen: ``mvg train --model hint_blend --init
-BLEND.pt --set "train.freeze=[network]" ...``, or faster on cached network outputs
+Build one around a trained checkpoint with :func:`mvg.compose.blend_from_checkpoint` (``mvg blend``
+on the command line) and train the head with the network frozen: ``mvg train --model hint_blend
+--init BLEND.pt --set "train.freeze=[network]" ...``, or faster on cached network outputs
 (``experiments/recommended.py``, through :meth:`HintBlend.blend`).
 """
 
@@ -36,24 +36,24 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mvg.models.base import MVSModel, check_batch, wrapper_run_config
+from mvg.fills import PLANE, fill_hints, push_pull_fill, reject_outliers
+from mvg.models.base import MVSModel, check_batch
 from mvg.models.common import masked_log_l1
+from mvg.models.fallback import HintFallback
 from mvg.models.layers import ConvBnReLU
+from mvg.models.networks import NETWORKS, build_from_spec
 from mvg.modulation import GuidanceConfig
 
-#: The dense priors of :attr:`HintBlend.Config.prior`.
-PRIORS: dict[str, str] = {
-    "plane": "local plane fits to the hints",
-    "bilateral": "plane fits to each pixel's nearest hints, weighted by distance and colour similarity",
-    "bilateral_mvs": "the same, weighted also by similarity in the network's depth",
-}
+#: The fills of :data:`mvg.fills.FILLS` that :attr:`HintBlend.Config.prior` takes.
+BLEND_FILLS: tuple[str, ...] = ("plane", "bilateral", "bilateral_mvs")
+#: What :class:`HintBlend` may wrap: a network, or a fallback of two.
+_INNER: dict[str, type[MVSModel]] = {**NETWORKS, HintFallback.name: HintFallback}
 
 #: Windows (pixels) of the local hint-density features.
 _DENSITY_WINDOWS = (15, 63)
@@ -156,17 +156,17 @@ class HintBlend(MVSModel):
         levels: stride-2 levels of the head's U-Net (receptive field about ``2**levels * 10`` px).
         blend_bias: the head's initial blend logit (6: ``w = 0.998``, the prior).
         residual_scale: bound of the log-depth residual ``r`` (0.2: about +-20 %).
-        prior: the hints' dense prior: ``"plane"``, local plane fits
-            (:func:`mvg.models.guidenet.hint_prior`), or ``"bilateral"``, plane fits to each pixel's
+        prior: the hints' dense prior, a fill of :data:`mvg.fills.FILLS`: ``"plane"``, local plane
+            fits (:func:`mvg.fills.plane_fill`), or ``"bilateral"``, plane fits to each pixel's
             nearest hints weighted by distance and colour similarity in the reference image
-            (:func:`mvg.baselines.bilateral_prior`: sharper across colour edges when hints are
+            (:func:`mvg.fills.bilateral_batch_fill`: sharper across colour edges when hints are
             sparse; CPU), or ``"bilateral_mvs"``, the same also weighted by how close the MVS
             network's depth at the hint is to its depth at the pixel (relative changes only, so a
             network wrong in scale still shows where a foreground ends;
-            :data:`mvg.baselines.BILATERAL_MVS`).
-        prior_sigma: the ``"plane"`` prior's window scale (``hint_prior``'s ``sigma_factor``).
+            :data:`mvg.fills.BILATERAL_MVS`).
+        prior_sigma: the ``"plane"`` prior's window scale (``plane_fill``'s ``sigma_factor``).
         reject_outliers: drop hints that disagree with their neighbours
-            (:func:`mvg.hints.reject_outlier_hints`) before the network and the prior see them.
+            (:func:`mvg.fills.reject_outliers`) before the network and the prior see them.
         loss_scale: the training loss (:func:`mvg.models.common.masked_log_l1`): 0, L1 on log
             depth; > 0, its robust form at that relative scale (0.02: a smooth count of the
             pixels ``err_rel_0.02`` counts).
@@ -178,7 +178,7 @@ class HintBlend(MVSModel):
         blend_bias: float = 6.0
         residual_scale: float = 0.2
         prior: str = "plane"
-        prior_sigma: float = 0.4
+        prior_sigma: float = PLANE.sigma_factor
         reject_outliers: bool = True
         loss_scale: float = 0.02
 
@@ -196,8 +196,8 @@ class HintBlend(MVSModel):
                 raise ValueError(f"levels: expected 1..8, got {self.levels}")
             if not self.residual_scale >= 0:
                 raise ValueError(f"residual_scale: expected >= 0, got {self.residual_scale}")
-            if self.prior not in PRIORS:
-                raise ValueError(f"prior: expected one of {list(PRIORS)}, got {self.prior!r}")
+            if self.prior not in BLEND_FILLS:
+                raise ValueError(f"prior: expected one of {list(BLEND_FILLS)}, got {self.prior!r}")
             if not self.prior_sigma > 0:
                 raise ValueError(f"prior_sigma: expected > 0, got {self.prior_sigma}")
             if not self.loss_scale >= 0:
@@ -205,13 +205,11 @@ class HintBlend(MVSModel):
             object.__setattr__(self, "network", dict(self.network))
 
     def __init__(self, config: Config, *, guided: bool = True, guidance: GuidanceConfig | None = None) -> None:
-        from mvg.models import model_from_config
-
         if not guided:
             raise ValueError("hint_blend: is a guided model (build it with guided=True)")
         super().__init__(config, guided=True)
         assert config.network is not None  # Config checks it
-        self.network = model_from_config(config.network)
+        self.network = build_from_spec(_INNER, config.network)
         self.config = dataclasses.replace(config, network=self.network.config_dict())
         self.guidance = self.network.guidance  # the hints' modulation is the network's own
         self.head = BlendHead(_FEATURES, config.width, config.blend_bias, config.levels)
@@ -220,9 +218,7 @@ class HintBlend(MVSModel):
         """``[B,1,H,W]`` hints with the outliers dropped (``reject_outliers``; else as they are)."""
         if not self.config.reject_outliers:
             return hints
-        from mvg.hints import reject_outlier_hints
-
-        return reject_outlier_hints(hints).to(hints.dtype)
+        return reject_outliers(hints)
 
     @staticmethod
     def features(
@@ -234,8 +230,6 @@ class HintBlend(MVSModel):
         ``[B,H,W]``, the (cleaned) hint mask and its local densities, the hints dropped as outliers
         (``raw_hints`` ``[B,1,H,W]`` against ``hints``), and the prior's offset from its hints'
         zeroth-order push-pull fill (where it bends away from the smooth fill: edges, slopes)."""
-        from mvg.models.guidenet import push_pull_fill
-
         valid = hints > 0
         dtype = log_mvs.dtype
         tiny = torch.finfo(dtype).tiny
@@ -283,7 +277,7 @@ class HintBlend(MVSModel):
         for name, value, channels in (("image", image, 3), ("raw_hints", raw_hints, 1), ("hints", hints, 1)):
             if tuple(value.shape) != (b, channels, height, width):
                 raise ValueError(f"{name}: expected {[b, channels, height, width]}, got {list(value.shape)}")
-        prior, has_hints = self.prior(image, hints, mvs)
+        prior, has_hints = self.fill(image, hints, mvs)
         if not bool(has_hints.any()):
             return outputs
         tiny = torch.finfo(mvs.dtype).tiny
@@ -303,25 +297,16 @@ class HintBlend(MVSModel):
         )
         return outputs
 
-    def prior(
+    def fill(
         self, image: torch.Tensor, hints: torch.Tensor, mvs: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The hints' dense prior (``prior``): ``image`` ``[B,3,H,W]`` (0-1), ``hints`` ``[B,1,H,W]``,
-        the network's depth ``mvs`` ``[B,H,W]`` (needed by ``"bilateral_mvs"``) -> ``(prior
-        [B,1,H,W], has_hints [B] bool)``."""
-        if self.config.prior == "bilateral_mvs":
-            from mvg.baselines import BILATERAL_MVS, bilateral_prior
-
-            if mvs is None:
-                raise ValueError("mvs: the 'bilateral_mvs' prior needs the network's [B, H, W] depth")
-            return bilateral_prior(hints, image, guide=mvs, **BILATERAL_MVS)
-        if self.config.prior == "bilateral":
-            from mvg.baselines import bilateral_prior
-
-            return bilateral_prior(hints, image)
-        from mvg.models.guidenet import hint_prior
-
-        return hint_prior(hints, sigma_factor=self.config.prior_sigma)
+        """The hints' dense fill (the fill ``prior`` of :data:`mvg.fills.FILLS`): ``image``
+        ``[B,3,H,W]`` (0-1), ``hints`` ``[B,1,H,W]``, the network's depth ``mvs`` ``[B,H,W]`` (needed
+        by ``"bilateral_mvs"``) -> ``(fill [B,1,H,W], has_hints [B] bool)``."""
+        if self.config.prior == "bilateral_mvs" and mvs is None:
+            raise ValueError("mvs: the 'bilateral_mvs' prior needs the network's [B, H, W] depth")
+        settings = {"sigma_factor": self.config.prior_sigma} if self.config.prior == "plane" else {}
+        return fill_hints(self.config.prior, hints, images=image, guide=mvs, **settings)
 
     def loss(self, outputs: Mapping[str, Any], batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         """:meth:`depth_loss` over valid full-resolution GT (train the head with the network frozen)."""
@@ -337,21 +322,4 @@ class HintBlend(MVSModel):
         return masked_log_l1(depth, gt, mask, scale=self.config.loss_scale)
 
 
-def blend_from_checkpoint(path: str | Path, **options: Any) -> tuple[HintBlend, dict[str, Any]]:
-    """A :class:`HintBlend` around the network of checkpoint ``path`` (its weights loaded, the head
-    fresh), and that checkpoint. ``options``: other :class:`HintBlend.Config` fields."""
-    from mvg.checkpoint import load_checkpoint, restore_model
-
-    ckpt = load_checkpoint(path)
-    model = HintBlend(HintBlend.Config(network=ckpt["model"], **options))
-    restore_model(model.network, ckpt, path=path)
-    return model, ckpt
-
-
-def blend_run_config(network_run: Mapping[str, Any] | None, model: HintBlend, out: str | Path) -> dict[str, Any] | None:
-    """The training config of ``model`` (:func:`mvg.models.base.wrapper_run_config`): the network's
-    run with the blend as the model and the network frozen."""
-    return wrapper_run_config(network_run, model, out, freeze=["network"])
-
-
-__all__ = ["BlendHead", "HintBlend", "blend_from_checkpoint", "blend_run_config", "hint_density", "window_fraction"]
+__all__ = ["BLEND_FILLS", "BlendHead", "HintBlend", "hint_density", "window_fraction"]

@@ -7,24 +7,25 @@ each sample of a batch to the guided network when it has at least one hint and t
 network otherwise. So without hints it *is* the unguided network and with hints it *is* the guided
 one, to the bit, whatever the rest of the batch holds (each network sees only its own samples).
 
-Build one from two checkpoints with :func:`fallback_from_checkpoints` (``mvg fallback`` on the
-command line); it saves, loads and evaluates like any network (``mvg eval --ckpt``). Training it
-trains the guided network on the samples with hints; freeze the unguided one
-(``train.freeze=[unguided_net]``, as :func:`fallback_run_config` sets), whose samples then carry no
-gradient: ``mvg.train.train(from_dict(ckpt["config"]), init=path)`` fine-tunes the guided half of a
-saved fallback. On the command line, fine-tune the guided checkpoint and combine again.
+Build one from two checkpoints with :func:`mvg.compose.fallback_from_checkpoints` (``mvg fallback``
+on the command line); it saves, loads and evaluates like any network (``mvg eval --ckpt``). Training
+it trains the guided network on the samples with hints; freeze the unguided one
+(``train.freeze=[unguided_net]``, as :func:`mvg.compose.fallback_run_config` sets), whose samples
+then carry no gradient: ``mvg.train.train(from_dict(ckpt["config"]), init=path)`` fine-tunes the
+guided half of a saved fallback. On the command line, fine-tune the guided checkpoint and combine
+again.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
 
-from mvg.models.base import MVSModel, check_batch, wrapper_run_config
+from mvg.models.base import MVSModel, check_batch
+from mvg.models.networks import NETWORKS, build_from_spec
 from mvg.modulation import GuidanceConfig
 
 
@@ -105,14 +106,12 @@ class HintFallback(MVSModel):
             object.__setattr__(self, "unguided_model", unguided)
 
     def __init__(self, config: Config, *, guided: bool = True, guidance: GuidanceConfig | None = None) -> None:
-        from mvg.models import model_from_config
-
         if not guided:
             raise ValueError("fallback: is a guided model (build it with guided=True)")
         super().__init__(config, guided=True)
         assert config.guided_model is not None and config.unguided_model is not None  # Config checks both
-        self.guided_net = model_from_config(config.guided_model)
-        self.unguided_net = model_from_config(config.unguided_model)
+        self.guided_net = build_from_spec(NETWORKS, config.guided_model)
+        self.unguided_net = build_from_spec(NETWORKS, config.unguided_model)
         # Specs with every field (an older checkpoint's spec may lack newer defaulted ones).
         self.config = dataclasses.replace(
             config, guided_model=self.guided_net.config_dict(), unguided_model=self.unguided_net.config_dict()
@@ -150,31 +149,4 @@ class HintFallback(MVSModel):
         return self.guided_net.loss(outputs, batch)
 
 
-def fallback_from_checkpoints(guided: str | Path, unguided: str | Path) -> tuple[HintFallback, dict[str, Any]]:
-    """A :class:`HintFallback` of the networks of two checkpoints (``guided`` trained with hints,
-    ``unguided`` without), and the guided checkpoint (its training config describes the data)."""
-    from mvg.checkpoint import load_checkpoint, restore_model
-
-    ckpts = []
-    for path, want in ((guided, True), (unguided, False)):
-        ckpt = load_checkpoint(path)
-        spec = ckpt["model"]
-        if bool(spec.get("guided")) != want:
-            kind, got = ("a guided", "an unguided") if want else ("an unguided", "a guided")
-            raise ValueError(f"{path}: expected {kind} network, got {got} {spec.get('name')}")
-        ckpts.append(ckpt)
-    model = HintFallback(HintFallback.Config(guided_model=ckpts[0]["model"], unguided_model=ckpts[1]["model"]))
-    restore_model(model.guided_net, ckpts[0], path=guided)
-    restore_model(model.unguided_net, ckpts[1], path=unguided)
-    return model.eval(), ckpts[0]
-
-
-def fallback_run_config(
-    guided_run: Mapping[str, Any] | None, model: HintFallback, out: str | Path
-) -> dict[str, Any] | None:
-    """The training config of ``model`` (:func:`mvg.models.base.wrapper_run_config`): the guided
-    network's run with the fallback as the model and every weight but the guided network's frozen."""
-    return wrapper_run_config(guided_run, model, out, freeze=["unguided_net"])
-
-
-__all__ = ["HintFallback", "fallback_from_checkpoints", "fallback_run_config", "merge_samples", "select_samples"]
+__all__ = ["HintFallback", "merge_samples", "select_samples"]

@@ -21,7 +21,7 @@ above, unchanged, so its runs and checkpoints reproduce). A 2 % error of a near 
 fraction of ``[depth_min, depth_max]``, which the range sigmoid hardly resolves. With
 ``"prior"`` the network predicts a bounded relative residual over a dense fill of the hints:
 
-* ``prior = hint_prior(hints)`` (:func:`hint_prior`: Gaussian-weighted local plane fits,
+* ``prior = plane_fill(hints)`` (:func:`mvg.fills.plane_fill`: Gaussian-weighted local plane fits,
   push-pull where no hint is near, computed without gradients in the input's dtype and device),
   clamped to ``[depth_min, depth_max]``;
 * ``depth = prior exp(residual_scale tanh(logit))`` (a log-depth residual within
@@ -66,6 +66,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mvg.fills import PLANE, plane_fill
 from mvg.models.base import MVSModel, check_batch
 from mvg.models.common import masked_log_l1, stage_loss
 from mvg.models.layers import ConvBnReLU
@@ -75,139 +76,6 @@ from mvg.modulation import GuidanceConfig
 OUTPUTS: tuple[str, ...] = ("range", "prior")
 #: The depth losses of :class:`GuideNet.Config` ``depth_loss``.
 DEPTH_LOSSES: tuple[str, ...] = ("smooth_l1", "log_l1")
-
-
-def _sum_pool2(x: torch.Tensor) -> torch.Tensor:
-    """``[B, C, h, w] -> [B, C, ceil(h/2), ceil(w/2)]``: sums over 2x2 blocks (partial at the border)."""
-    return F.avg_pool2d(x, 2, ceil_mode=True, divisor_override=1)
-
-
-def push_pull_fill(hints: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """A zeroth-order dense fill of sparse hints by push-pull (Gortler et al. 1996).
-
-    *Pull*: the hint values and counts are summed over 2x2 blocks, level after level, down to
-    1x1. *Push*: from the coarsest level up, each level's fill is ``a mean + (1 - a)
-    upsample(coarser fill)`` (bilinear) with ``a = min(hint count of the block, 1)``: a block with a
-    hint keeps its hints' mean, an empty one takes the coarser fill. Hint pixels keep their value,
-    a constant hint map fills to that constant, and every value is a convex combination of hints.
-
-    Args:
-        hints: ``[B, 1, H, W]`` depths (read where ``valid``).
-        valid: ``[B, 1, H, W]`` bool.
-
-    Returns:
-        ``[B, 1, H, W]``, 0 everywhere in a sample without hints.
-    """
-    counts = [valid.to(hints.dtype)]
-    sums = [torch.where(valid, hints, torch.zeros_like(hints))]
-    while counts[-1].shape[-2] > 1 or counts[-1].shape[-1] > 1:
-        counts.append(_sum_pool2(counts[-1]))
-        sums.append(_sum_pool2(sums[-1]))
-    fill = sums[-1] / counts[-1].clamp_min(1.0)  # [B, 1, 1, 1]: the mean hint (0 without hints)
-    for level in reversed(range(len(counts) - 1)):
-        count = counts[level]
-        coarse = F.interpolate(fill, size=count.shape[-2:], mode="bilinear", align_corners=False)
-        weight = count.clamp(max=1.0)
-        fill = weight * (sums[level] / count.clamp_min(1.0)) + (1.0 - weight) * coarse
-    return fill
-
-
-def local_plane_fill(
-    hints: torch.Tensor, valid: torch.Tensor, sigma: float, *, ridge: float = 1e-3
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """First-order normalised convolution (Knutsson & Westin 1993) of ONE sample's hints: at every
-    pixel, the value at that pixel of the plane fitted to the hints by least squares with Gaussian
-    weights ``exp(-|q - p|^2 / (2 sigma^2))`` (truncated at 3 sigma). Exact on planes; where fewer
-    than three non-collinear hints are in reach, ``ridge`` (on the plane's slope, in units of
-    sigma) pulls the fit towards the weighted mean.
-
-    Args:
-        hints: ``[1, 1, H, W]`` depths (read where ``valid``).
-        valid: ``[1, 1, H, W]`` bool.
-        sigma: window scale in pixels (> 0).
-
-    Returns:
-        ``(fill [1, 1, H, W], support [1, 1, H, W] bool)``: ``support`` is false where no hint is
-        within the window (the fill is 0 there).
-    """
-    h, w = hints.shape[-2:]
-    radius = min(int(math.ceil(3.0 * sigma)), max(h, w))
-    t = torch.arange(-radius, radius + 1, dtype=hints.dtype, device=hints.device) / sigma
-    g0 = torch.exp(-0.5 * t * t)
-    g1, g2 = g0 * t, g0 * t * t  # offsets (q - p) / sigma times the Gaussian
-    weight = valid.to(hints.dtype)
-    value = torch.where(valid, hints, torch.zeros_like(hints))
-    wx = [F.conv2d(weight, g.view(1, 1, 1, -1), padding=(0, radius)) for g in (g0, g1, g2)]
-    dx = [F.conv2d(value, g.view(1, 1, 1, -1), padding=(0, radius)) for g in (g0, g1)]
-
-    def vert(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        return F.conv2d(x, g.view(1, 1, -1, 1), padding=(radius, 0))[0, 0]
-
-    s0, sx, sy = vert(wx[0], g0), vert(wx[1], g0), vert(wx[0], g1)
-    sxx, sxy, syy = vert(wx[2], g0), vert(wx[1], g1), vert(wx[0], g2)
-    sd, sdx, sdy = vert(dx[0], g0), vert(dx[1], g0), vert(dx[0], g1)
-    support = s0 > 1e-6  # at least one hint within the window (the smallest weight is exp(-9))
-    norm = torch.where(support, s0, torch.ones_like(s0))
-    one, zero = torch.ones_like(s0), torch.zeros_like(s0)
-    system = torch.stack(
-        [
-            torch.stack([one, sx / norm, sy / norm], -1),
-            torch.stack([sx / norm, sxx / norm + ridge, sxy / norm], -1),
-            torch.stack([sy / norm, sxy / norm, syy / norm + ridge], -1),
-        ],
-        -2,
-    )  # [H, W, 3, 3]: the normalised moments (identity-like where there is no support)
-    rhs = torch.stack([sd / norm, sdx / norm, sdy / norm], -1)[..., None]  # [H, W, 3, 1]
-    fill = torch.linalg.solve(system, rhs)[..., 0, 0]
-    fill = torch.where(support, fill, zero)
-    return fill[None, None], support[None, None]
-
-
-def hint_prior(hints: torch.Tensor, *, sigma_factor: float = 0.4) -> tuple[torch.Tensor, torch.Tensor]:
-    """A dense depth prior from sparse hints, computed without gradients in ``hints``' dtype/device.
-
-    Per sample: :func:`local_plane_fill` with ``sigma = sigma_factor * sqrt(H W / n)`` (``n``
-    hints: ``sqrt(H W / n)`` is their mean spacing), :func:`push_pull_fill` where no hint is
-    within that window, everything clamped to the sample's ``[min hint, max hint]``, and the hint
-    pixels set to their hint. A constant hint map gives that constant; a plane's hints give the
-    plane wherever the window holds three non-collinear hints. (``sigma_factor = 0.4`` was chosen
-    on the fmvg hints of the synthetic validation split and the HoloLens fine-tuning part, not on
-    the test sets.)
-
-    Args:
-        hints: ``[B, 1, H, W]`` depths; only finite values ``> 0`` are hints.
-        sigma_factor: window scale in units of the mean hint spacing (> 0).
-
-    Returns:
-        ``(prior [B, 1, H, W], has_hints [B] bool)``; the prior is 0 everywhere in a sample
-        without hints (``has_hints`` false there).
-    """
-    if hints.dim() != 4 or hints.shape[1] != 1:
-        raise ValueError(f"hints: expected [B, 1, H, W], got {list(hints.shape)}")
-    if not hints.is_floating_point():
-        raise TypeError(f"hints: expected a floating-point tensor, got {hints.dtype}")
-    if not sigma_factor > 0:
-        raise ValueError(f"sigma_factor: expected > 0, got {sigma_factor}")
-    with torch.no_grad():
-        hints = hints.detach()
-        valid = torch.isfinite(hints) & (hints > 0)
-        hints = torch.where(valid, hints, torch.zeros_like(hints))
-        coarse = push_pull_fill(hints, valid)
-        counts = valid.flatten(1).sum(dim=1)
-        h, w = hints.shape[-2:]
-        priors = []
-        for b in range(hints.shape[0]):
-            count = int(counts[b])
-            if count == 0:
-                priors.append(torch.zeros_like(hints[b : b + 1]))
-                continue
-            sigma = sigma_factor * math.sqrt(h * w / count)
-            fill, support = local_plane_fill(hints[b : b + 1], valid[b : b + 1], sigma)
-            sample = hints[b : b + 1][valid[b : b + 1]]
-            fill = torch.where(support, fill, coarse[b : b + 1]).clamp(sample.min(), sample.max())
-            priors.append(torch.where(valid[b : b + 1], hints[b : b + 1], fill))
-        prior = torch.cat(priors)
-    return prior, counts > 0
 
 
 def spatially_variant_depthwise_conv(
@@ -393,11 +261,11 @@ class GuideNet(MVSModel):
             confidence_weight: weight of the confidence's binary cross-entropy in the loss.
             output: the depth parametrisation: ``"range"`` (the default, a sigmoid over
                 ``[depth_min, depth_max]``) or ``"prior"`` (a bounded relative residual over the
-                hints' dense :func:`hint_prior`, which is also fed to the depth branch; see the
+                hints' dense :func:`mvg.fills.plane_fill`, which is also fed to the depth branch; see the
                 module docstring).
             residual_scale: ``s`` of ``"prior"``: the depth is ``prior exp(s tanh(logit))``, within
                 a factor ``exp(+-s)`` of the prior.
-            prior_sigma: ``sigma_factor`` of :func:`hint_prior` (``"prior"`` only).
+            prior_sigma: ``sigma_factor`` of :func:`mvg.fills.plane_fill` (``"prior"`` only).
             depth_loss: ``"smooth_l1"`` (the default: smooth L1 on the depth, in scene units) or
                 ``"log_l1"`` (L1 on the log depth: a relative error, whose gradient does not fade
                 for the small errors that decide the relative-threshold metrics).
@@ -409,7 +277,7 @@ class GuideNet(MVSModel):
         confidence_weight: float = 0.1
         output: str = "range"
         residual_scale: float = 0.5
-        prior_sigma: float = 0.4
+        prior_sigma: float = PLANE.sigma_factor
         depth_loss: str = "smooth_l1"
 
         def __post_init__(self) -> None:
@@ -455,10 +323,10 @@ class GuideNet(MVSModel):
         return like.new_zeros((like.shape[0], 1, *like.shape[2:])) if hints is None else hints
 
     def prior(self, batch: Mapping[str, Any], like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(prior [B, H, W], has_hints [B] bool)``: :func:`hint_prior` of the batch's hints,
+        """``(prior [B, H, W], has_hints [B] bool)``: :func:`mvg.fills.plane_fill` of the batch's hints,
         clamped to ``[depth_min, depth_max]``; ``(depth_min + depth_max) / 2`` (the range
         parametrisation's value at logit 0) in a sample without hints. ``like``: ``[B, 3, H, W]``."""
-        prior, has_hints = hint_prior(self._hint_map(batch, like), sigma_factor=self.config.prior_sigma)
+        prior, has_hints = plane_fill(self._hint_map(batch, like), sigma_factor=self.config.prior_sigma)
         depth_min = batch["depth_min"].to(like)[:, None, None]
         depth_max = batch["depth_max"].to(like)[:, None, None]
         mid = depth_min + (depth_max - depth_min) * 0.5
@@ -566,8 +434,5 @@ __all__ = [
     "GuidedConv",
     "GuidedDepthBranch",
     "ImageBranch",
-    "hint_prior",
-    "local_plane_fill",
-    "push_pull_fill",
     "spatially_variant_depthwise_conv",
 ]

@@ -44,6 +44,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from mvg.errors import CheckpointError
+
 #: format name -> module under mvg.weights (a static table, imported on first use).
 FORMATS: dict[str, str] = {
     "patchmatchnet": "patchmatchnet",
@@ -68,6 +70,7 @@ def _available_formats() -> dict[str, ModuleType]:
 
 def _keys_seen_by(module: ModuleType, keys: Any) -> set[str]:
     """The keys a format's ``matches`` sees: as stored for a ``RAW_KEYS`` format, else prefix-stripped."""
+    # lazy: torch (mvg.weights lists its formats without it)
     from mvg.weights.common import strip_prefixes
 
     if getattr(module, "RAW_KEYS", False):
@@ -105,6 +108,7 @@ def import_weights(
         CheckpointError: the file is not readable, or its keys or shapes do not fit the format
             (the message names them, and the format the keys look like if another).
     """
+    # lazy: torch (mvg.weights lists its formats without it)
     from mvg.weights.common import read_upstream_state_dict
 
     module = format_module(format)
@@ -123,7 +127,7 @@ def build_imported(
     **config: Any,
 ) -> Any:
     """:func:`import_weights` on a state dict already read (keys as stored, or prefix-stripped)."""
-    from mvg.errors import CheckpointError
+    # lazy: torch (mvg.weights lists its formats without it)
     from mvg.models import build_model
     from mvg.weights.common import ConversionError, load_converted, strip_prefixes
 
@@ -163,6 +167,7 @@ def build_imported(
 
 def write_imported(model: Any, out: str | Path, *, source: str | Path, format: str) -> Path:
     """Save an imported network as a weights-only mvg checkpoint (atomically)."""
+    # lazy: torch (mvg.weights lists its formats without it)
     from mvg.checkpoint import save_checkpoint
 
     module = format_module(format)

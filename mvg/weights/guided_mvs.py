@@ -58,6 +58,8 @@ from typing import Any
 
 import torch
 
+from mvg.modulation import GuidanceConfig
+from mvg.weights import format_module
 from mvg.weights.common import ConversionError, negate_scores
 
 SOURCE = {
@@ -87,8 +89,6 @@ _NUM_STAGES = 3
 
 
 def _format(network: str) -> ModuleType:
-    from mvg.weights import format_module
-
     return format_module(NETWORKS[network][1])
 
 
@@ -217,8 +217,6 @@ def convert(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 def guidance(state_dict: Mapping[str, torch.Tensor]) -> Any:
     """The authors' modulation (the same hard-coded constants in every network)."""
-    from mvg.modulation import GuidanceConfig
-
     del state_dict
     return GuidanceConfig.reference()
 

@@ -29,6 +29,7 @@ from typing import Any
 
 import torch
 
+from mvg.models.patchmatchnet import PatchmatchNet
 from mvg.weights.common import ConversionError, rename_keys
 
 MODEL = "patchmatchnet"
@@ -160,8 +161,6 @@ def convert(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     Raises:
         ConversionError: keys that fit no rule (all named).
     """
-    from mvg.models.patchmatchnet import PatchmatchNet
-
     try:
         config = PatchmatchNet.Config(**model_config(state_dict))
     except ValueError as exc:
