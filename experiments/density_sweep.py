@@ -9,9 +9,9 @@ samples with the same hints (fmvg: aggregated from every view and occlusion-filt
 - ``bilateral``: plane fits to each pixel's nearest hints weighted by distance and colour
   similarity (``mvg eval --baseline bilateral``), no network (the recommended model's prior without the
   network's depth, on the hints as they are);
-- ``recommended``: ``checkpoints/recommended.pt``;
+- ``recommended``: ``mvg/checkpoints/recommended.pt``;
 - ``unguided``: the best unguided network the project has (``--unguided CKPT``; default
-  ``checkpoints/patchmatchnet-dtu.pt``, the upstream DTU-trained PatchmatchNet), run without hints.
+  ``mvg/checkpoints/patchmatchnet-dtu.pt``, the upstream DTU-trained PatchmatchNet), run without hints.
 
 Test sets: the last 40 % of the HoloLens sequence (352x512, 4 views, the part no shipped network
 was fine-tuned on), the synthetic 256x320 test scenes (5 views), and ICL-NUIM living room 1
@@ -198,7 +198,7 @@ def plot(test_sets: Sequence[str]) -> Path:
 
 #: What the numbers say (session 10; rewrite when the rows change).
 FINDINGS = """\
-**Where each wins.** On the HoloLens test part the recommended model (`checkpoints/recommended.pt`;
+**Where each wins.** On the HoloLens test part the recommended model (`mvg/checkpoints/recommended.pt`;
 `experiments/recommended.py`) is the best method at every density and condition. It drops outlier
 hints, runs the robust DTU-fine-tuned PatchmatchNet on the rest, and fills the hints with plane
 fits to each pixel's 12 nearest hints weighted by distance, by colour similarity in the reference
@@ -273,8 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--unguided", type=Path, default=REPO / "checkpoints" / "patchmatchnet-dtu.pt")
-    parser.add_argument("--recommended", type=Path, default=REPO / "checkpoints" / "recommended.pt",
+    parser.add_argument("--unguided", type=Path, default=REPO / "mvg" / "checkpoints" / "patchmatchnet-dtu.pt")
+    parser.add_argument("--recommended", type=Path, default=REPO / "mvg" / "checkpoints" / "recommended.pt",
                         help="the guided model measured as `recommended` (a candidate's checkpoint before it ships)")
     parser.add_argument("--sets", nargs="+", default=["hololens", "synth", "icl"], choices=["hololens", "synth", "icl"])
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))

@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--offset: expected three numbers x,y,z")
     torch.set_num_threads(args.threads)
     dataset = test_part()
-    checkpoints = Path(__file__).resolve().parents[1] / "checkpoints"
+    checkpoints = Path(__file__).resolve().parents[1] / "mvg" / "checkpoints"
     estimators = {
         "recommended": DepthEstimator.from_checkpoint(device="cpu"),
         "upstream DTU PatchmatchNet": DepthEstimator.from_checkpoint(checkpoints / "patchmatchnet-dtu.pt", num_views=4, device="cpu"),

@@ -2,7 +2,7 @@
 
 Rows:
 
-- ``pt-patchmatchnet-dtu``: ``checkpoints/patchmatchnet-dtu.pt``, the upstream weights converted by
+- ``pt-patchmatchnet-dtu``: ``mvg/checkpoints/patchmatchnet-dtu.pt``, the upstream weights converted by
   ``mvg import-weights --format patchmatchnet`` (unguided, not trained here);
 - ``pt-patchmatchnet-fmvg-synth`` -> ``pt-patchmatchnet-fmvg``: initialised from it, guided with
   3 % fmvg hints, fine-tuned on the synthetic scenes at 256x320 and then on the first 60 % of the
@@ -139,7 +139,7 @@ ORDER = ("interpolation", DTU, "pt-patchmatchnet-fmvg", "pt-patchmatchnet-rand",
 NOTE = """\
 HoloLens test part at its native 352x512 (25 keyframes, 3 sources), fmvg hints, seed 0;
 synthetic: the 256x320 test scenes (18 images). The upstream DTU-trained PatchmatchNet, imported
-(`checkpoints/patchmatchnet-dtu.pt`), is the best unguided network the project has: 0.840 on
+(`mvg/checkpoints/patchmatchnet-dtu.pt`), is the best unguided network the project has: 0.840 on
 HoloLens against 0.902 for our `patchmatchnet-none.pt`, and 0.184 against 0.919 on the synthetic
 scenes. Fine-tuned from it with guidance (80 synthetic + 100 HoloLens steps, Adam 1e-4;
 `checkpoints/patchmatchnet-fmvg-dtu.pt`, `-robust.pt`), 3 % fmvg hints: 0.468 / 0.503 on HoloLens,

@@ -1,11 +1,11 @@
-"""The recommended model (``checkpoints/recommended.pt``): the robust guided PatchmatchNet
+"""The recommended model (``mvg/checkpoints/recommended.pt``): the robust guided PatchmatchNet
 (``checkpoints/patchmatchnet-fmvg-dtu-robust.pt``, fine-tuned from the upstream DTU weights) blended
 per pixel with its hints' dense prior by a trained U-Net head (:class:`mvg.models.blend.HintBlend`:
 outlier hints dropped first, then ``log depth = w log prior + (1 - w) log mvs + r``; the prior is
 ``bilateral_mvs`` (session 10): plane fits to each pixel's nearest hints weighted by similarity in
 colour and in the network's own depth, :func:`mvg.hints.bilateral_fill` with
 :data:`mvg.fills.BILATERAL_MVS`, so the network shows the prior where depth edges are); a sample
-without hints goes to the upstream DTU-trained PatchmatchNet (``checkpoints/patchmatchnet-dtu.pt``),
+without hints goes to the upstream DTU-trained PatchmatchNet (``mvg/checkpoints/patchmatchnet-dtu.pt``),
 the best unguided network the project has (the robust one is 2-33 % worse without hints).
 
 The network stays frozen, so it runs once per training sample and hint draw, not once per step:
@@ -24,7 +24,7 @@ The network stays frozen, so it runs once per training sample and hint draw, not
    log-depth loss at 2 %; L1 had the head trade many near-exact pixels for a few far-off ones and
    end behind its own prior on ``err_rel_0.02``), Adam with a cosine schedule, resumable from
    ``$MVG_RUNS/rec2/last.pt``;
-4. exported (weights only) to ``checkpoints/recommended.pt`` (``--export trained``).
+4. exported (weights only) to ``mvg/checkpoints/recommended.pt`` (``--export trained``).
 
 **What ships** (``--export untrained``, the default): the head as built, so the model is the
 ``bilateral_mvs`` prior of the outlier-cleaned hints (``w = 0.998``) and, where no hint exists, the DTU
@@ -59,7 +59,7 @@ from pretrained import synth256
 log = logging.getLogger("recommended")
 
 GUIDED = REPO / "checkpoints" / "patchmatchnet-fmvg-dtu-robust.pt"
-UNGUIDED = REPO / "checkpoints" / "patchmatchnet-dtu.pt"
+UNGUIDED = REPO / "mvg" / "checkpoints" / "patchmatchnet-dtu.pt"
 OUT = RUNS / "rec2"
 AUGMENT = {"density": (0.0008, 0.12), "noise": (0.0, 0.015), "outliers": (0.0, 0.08),
            "patterns": ("uniform", "uniform", "lines")}  # fmt: skip
@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cache-only", action="store_true", help="build the cache and stop")
     parser.add_argument("--export", choices=["trained", "untrained", "none"], default="untrained",
-                        help="what becomes checkpoints/recommended.pt: the trained head, the head as built "
+                        help="what becomes mvg/checkpoints/recommended.pt: the trained head, the head as built "
                              "(no cache, no training; what ships, see the module docs), or nothing")  # fmt: skip
     args = parser.parse_args(argv)
     configure_logging()
@@ -209,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
 
     model, _ = load_model(blend0())
     model.eval()
-    dest = REPO / "checkpoints" / "recommended.pt"
+    dest = REPO / "mvg" / "checkpoints" / "recommended.pt"
     if args.export == "untrained":  # the head as built: the cleaned hints' prior, the network without hints
         from mvg.checkpoint import save_checkpoint
 

@@ -14,7 +14,7 @@ One command::
 (``scan24_compare.png``). The pictures of docs/RESULTS.md::
 
     python experiments/scan24_sfm.py                                  # the demo network, 288x384
-    python experiments/scan24_sfm.py --ckpt checkpoints/patchmatchnet-dtu.pt --guidance none \
+    python experiments/scan24_sfm.py --ckpt mvg/checkpoints/patchmatchnet-dtu.pt --guidance none \
         --size 576x768 --name dtu-unguided
     python experiments/scan24_sfm.py --ckpt checkpoints/patchmatchnet-fmvg-dtu.pt --size 576x768 --name dtu-fmvg
     python experiments/scan24_sfm.py --compare "demo CAS-MVSNet, fmvg, 288x384=guided:288x384" \

@@ -17,8 +17,7 @@ MVSNet's Table 4 rows are Table 1's ``t1-mvsnet-{none,fmvg}`` (the same protocol
 runs); its Table 5b rows fine-tune those.
 
 Rows are resumable (see experiments/runner.py). The CAS-MVSNet rows feed the shipped checkpoints
-``checkpoints/cas_mvsnet-{none,fmvg}.pt`` (fine-tuned) and ``mvg/checkpoints/demo-{none,fmvg}.pt``
-(synthetic only).
+``checkpoints/cas_mvsnet-{none,fmvg}.pt`` (fine-tuned).
 """
 
 from __future__ import annotations
@@ -114,7 +113,6 @@ def main(argv: list[str] | None = None) -> int:
         if model == "cas_mvsnet" and not args.train_only:
             for guidance in args.guidance:
                 export_weights(Row(f"t5b-{model}-{guidance}", (), 0), REPO / "checkpoints" / f"{model}-{guidance}.pt")
-                export_weights(Row(f"t4-{model}-{guidance}", (), 0), REPO / "mvg" / "checkpoints" / f"demo-{guidance}.pt")
     return report()
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 from mvg.errors import CheckpointError
 
 #: The packaged network of each hint mode: file names in :func:`checkpoint_dir`.
-DEMO_CHECKPOINTS = {"none": "demo-none.pt", "fmvg": "demo-fmvg.pt"}
+DEMO_CHECKPOINTS = {"none": "patchmatchnet-dtu.pt", "fmvg": "recommended.pt"}
 
 
 def checkpoint_dir() -> Path:

@@ -184,7 +184,7 @@ def test_every_shipped_checkpoint_loads_and_predicts_a_depth_map(path, one_torch
     stem = path.stem.split("-")
     fallback = model.name == "fallback"  # a guided and an unguided network (mvg fallback)
     imported = (checkpoint.get("extra") or {}).get("imported_from") is not None  # <model>-<dataset>.pt
-    if stem[0] not in ("demo", "recommended"):  # checkpoints/<model>-<hints>[-variant].pt (recommended.pt: test_recommended.py)
+    if stem[0] != "recommended":  # <model>-<hints>[-variant].pt (recommended.pt: test_recommended.py)
         assert (model.guided_net.name if fallback else model.name) == stem[0]
         assert imported or model.guided == (stem[1] != "none")
     batch = make_batch(1, height=64, width=96, num_depths=16, hint_density=0.03)

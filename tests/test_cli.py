@@ -223,10 +223,10 @@ def _check_cloud_metrics(metrics, scene, points):
 def test_demo_with_packaged_checkpoints(workspace, tmp_path, monkeypatch, capsys):
     ckpts = tmp_path / "ckpts"
     ckpts.mkdir()
-    (ckpts / "demo-fmvg.pt").write_bytes(workspace["ckpt"].read_bytes())
+    (ckpts / "recommended.pt").write_bytes(workspace["ckpt"].read_bytes())
     unguided = tmp_path / "unguided"
     assert main(_train_args(workspace["scene"], unguided, workspace["config"], "--guidance", "none", "--iters", "1")) == 0
-    (ckpts / "demo-none.pt").write_bytes((unguided / "last.pt").read_bytes())
+    (ckpts / "patchmatchnet-dtu.pt").write_bytes((unguided / "last.pt").read_bytes())
     monkeypatch.setattr("mvg.packaged.checkpoint_dir", lambda: ckpts)
     capsys.readouterr()
     out = tmp_path / "demo"
@@ -272,7 +272,7 @@ def _one_view_scene(root: Path) -> Path:
         ("missing_data", "not found"),
         ("missing_config", "config file not found"),
         ("bad_threshold", "min_confidence"),
-        ("no_packaged_ckpt", r"demo-none\.pt: packaged checkpoint not found"),
+        ("no_packaged_ckpt", r"patchmatchnet-dtu\.pt: packaged checkpoint not found"),
         ("rgbd_without_poses", "poses: the rgbd layout needs"),
     ],
 )

@@ -18,7 +18,7 @@ from mvg.infer import DepthEstimator
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "mvg" / "checkpoints"
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,8 @@
-"""The shipped recommended model (checkpoints/recommended.pt) on hand-built scenes.
+"""The shipped recommended model (mvg/checkpoints/recommended.pt) on hand-built scenes.
 
 Known answers: it is a hint blend (bilateral prior guided by the network's depth) around a guided
 PatchmatchNet with the upstream DTU PatchmatchNet for samples without hints, under 10 MB, evaluated with fmvg hints and 4 views by default; without
-hints it is exactly ``checkpoints/patchmatchnet-dtu.pt`` (to the bit); on a scene of
+hints it is exactly ``mvg/checkpoints/patchmatchnet-dtu.pt`` (to the bit); on a scene of
 planes (:func:`test_models_variance.make_sample`) its depth off the hints is at least as good as
 the hints' own linear interpolation, and a hint moved far off its plane does not change it.
 """
@@ -22,7 +22,7 @@ from test_models_variance import make_batch, with_hints, without_hints
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "mvg" / "checkpoints"
 CHECKPOINT = CHECKPOINTS / "recommended.pt"
 
 

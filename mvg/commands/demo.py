@@ -7,9 +7,9 @@
 
 1. generates a procedural scene with exact depth (:mod:`mvg.data.synth`) into ``OUT/scene``, or
    uses ``--scene SCENE`` (MVSNet layout; metrics need its ``depths/``);
-2. runs the two networks shipped with mvg, ``mvg/checkpoints/demo-none.pt`` (the upstream
-   DTU-trained PatchmatchNet, unguided) and ``demo-fmvg.pt`` (the recommended model,
-   ``checkpoints/recommended.pt``: guided by filtered multi-view hints), or
+2. runs the two networks shipped with mvg, ``mvg/checkpoints/patchmatchnet-dtu.pt`` (the
+   upstream DTU-trained PatchmatchNet, unguided) and ``mvg/checkpoints/recommended.pt`` (the
+   recommended model: guided by filtered multi-view hints), or
    ``--unguided``/``--guided``, on every view with the same hints;
 3. fuses each network's depth maps into ``OUT/unguided.ply`` and ``OUT/guided.ply``;
 4. writes ``OUT/panels/*.png`` (image, hints, GT, both depths and their errors) and
@@ -56,8 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The arguments of ``mvg demo``."""
     parser.add_argument("--out", type=Path, default=Path("mvg-demo"), help="output folder (default: mvg-demo)")
     parser.add_argument("--scene", type=Path, default=None, help="run on this scene instead of a generated one")
-    parser.add_argument("--unguided", type=Path, default=None, metavar="CKPT", help="instead of the packaged demo-none.pt")
-    parser.add_argument("--guided", type=Path, default=None, metavar="CKPT", help="instead of the packaged demo-fmvg.pt")
+    parser.add_argument("--unguided", type=Path, default=None, metavar="CKPT", help="instead of the packaged patchmatchnet-dtu.pt")
+    parser.add_argument("--guided", type=Path, default=None, metavar="CKPT", help="instead of the packaged recommended.pt")
     gen = parser.add_argument_group("generated scene")
     gen.add_argument("--scene-views", type=int, default=5, help="views of the generated scene")
     gen.add_argument("--height", type=int, default=128, help="image height of the generated scene")

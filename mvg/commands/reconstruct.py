@@ -7,7 +7,7 @@
     mvg reconstruct --scene SCENE --baseline interpolation|prior|bilateral --guidance fmvg --density 0.03 [...]
     mvg reconstruct --scene SEQUENCE --layout rgbd --poses world_from_cam [--depth-scale 1000] [...]
 
-Without ``--ckpt`` the guided demo network shipped with mvg (``mvg/checkpoints/demo-fmvg.pt``)
+Without ``--ckpt`` the recommended model shipped with mvg (``mvg/checkpoints/recommended.pt``)
 is used; ``--baseline NAME`` uses a no-network baseline of :mod:`mvg.baselines` instead (the
 hints filled; ``--guidance`` and ``--density`` required, confidence 1, so ``--min-confidence``
 keeps every pixel and the fusion filters by geometric consistency alone). Writes
