@@ -31,7 +31,7 @@ from typing import Any
 import torch
 
 from mvg.errors import CheckpointError
-from mvg.fsutil import atomic_path
+from mvg.fsutil import atomic_file
 
 log = logging.getLogger(__name__)
 
@@ -107,8 +107,8 @@ def save_checkpoint(
         "extra": None if extra is None else dict(extra),
     }
     path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    with atomic_file(path) as handle:  # a Python file: a full disk is the OSError that says so
+        torch.save(payload, handle)
     log.debug("saved checkpoint %s (step %d)", path, step)
     return path
 

@@ -2,7 +2,10 @@
 
 Everything is built inside :func:`main`; importing this module does nothing. Each
 subcommand lives in :mod:`mvg.commands` as a module with ``add_arguments(parser)`` and
-``run(args) -> int``; the heavy imports (torch, pycolmap) happen inside ``run``.
+``run(args) -> int``; the heavy imports (torch, pycolmap) happen inside ``run``. Bad input ends
+in one line on stderr and exit status 2; a failure to write an output (a full disk, a read-only
+file system, ...) in one line naming the path and the cause, and exit status 3
+(:data:`mvg.errors.EXIT_IO`).
 """
 
 from __future__ import annotations
@@ -33,6 +36,22 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from mvg.errors import MvgError
 
     return (MvgError, ValueError, TypeError, FileNotFoundError, NotADirectoryError, PermissionError)
+
+
+def _io_error(exc: BaseException) -> BaseException | None:
+    """``exc`` as a :class:`mvg.errors.WriteError` when it is a failure to write (mvg's own, or an
+    OSError of the file system that a third-party writer raised: a full disk, a read-only file
+    system, ...), else None."""
+    import errno
+
+    from mvg.errors import WriteError, write_error
+
+    if isinstance(exc, WriteError):
+        return exc
+    file_system = (errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EFBIG, errno.EIO)
+    if isinstance(exc, OSError) and exc.errno in file_system:
+        return write_error(exc.filename or "output", exc)
+    return None
 
 
 def _one_line(exc: BaseException) -> str:
@@ -115,11 +134,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         log.error("interrupted")
         return 130
-    except _user_errors() as exc:
-        if args.debug:
+    except Exception as exc:
+        from mvg.errors import EXIT_IO
+
+        io_error = _io_error(exc)
+        if args.debug or (io_error is None and not isinstance(exc, _user_errors())):
             raise
-        print(f"mvg {args.command}: error: {_one_line(exc)}", file=sys.stderr)
-        return 2
+        print(f"mvg {args.command}: error: {_one_line(io_error or exc)}", file=sys.stderr)
+        return EXIT_IO if io_error is not None else 2
 
 
 if __name__ == "__main__":  # pragma: no cover

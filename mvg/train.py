@@ -3,7 +3,9 @@
 :func:`train` runs one :class:`mvg.config.ExperimentConfig`. The output folder holds
 ``config.yaml``, ``last.pt`` (the latest checkpoint, rewritten atomically every
 ``checkpoint_every`` steps and at the end) and ``metrics.csv`` (one row every ``log_every``
-steps, rewritten atomically with each checkpoint so that it always matches ``last.pt``).
+steps, rewritten atomically with each checkpoint so that it always matches ``last.pt``). A run
+killed during a write leaves a temporary ``.NAME.mvg-tmp-XXXX`` next to the intact previous file;
+the run removes those of its folder when it starts or resumes (:func:`mvg.fsutil.remove_stale_temps`).
 
 **Determinism.** Model initialisation is seeded from ``train.seed``; the data order of epoch ``e``
 is a permutation drawn from ``seed + e`` (``torch.utils.data.DistributedSampler``, also with one
@@ -42,7 +44,7 @@ from mvg.checkpoint import load_checkpoint, restore_model, rng_state, save_check
 from mvg.config import DataConfig, ExperimentConfig, dump_config, from_dict, to_dict
 from mvg.errors import CheckpointError
 from mvg.evaluate import DepthMetrics, to_device
-from mvg.fsutil import atomic_write_text
+from mvg.fsutil import atomic_write_text, remove_stale_temps
 
 if TYPE_CHECKING:
     from mvg.data import MVSDataset, RGBDSequenceDataset
@@ -485,6 +487,9 @@ class _Trainer:
 
             model = DistributedDataParallel(self.net, device_ids=[self.device.index] if self.device.type == "cuda" else None)
         if self.dist.is_main:
+            stale = remove_stale_temps(self.out)  # of writes that a killed run left unfinished
+            if stale:
+                log.info("removed %d unfinished temporary file(s) of an interrupted run: %s", len(stale), ", ".join(p.name for p in stale))
             atomic_write_text(self.out / CONFIG_NAME, dump_config(self.config))
         if self.step >= tc.iters:
             log.warning("the run is already at step %d of %d: nothing to do (raise --iters to continue)", self.step, tc.iters)

@@ -110,10 +110,10 @@ _KILLED_SAVE = textwrap.dedent(
     def dying_save(obj, f, *args, **kwargs):      # write half of the bytes, then die hard
         buf = io.BytesIO()
         real_save(obj, buf, *args, **kwargs)
-        with open(f, "wb") as handle:
-            handle.write(buf.getvalue()[: len(buf.getvalue()) // 2])
-            handle.flush()
-            os.fsync(handle.fileno())
+        handle = open(f, "wb") if isinstance(f, (str, os.PathLike)) else f
+        handle.write(buf.getvalue()[: len(buf.getvalue()) // 2])
+        handle.flush()
+        os.fsync(handle.fileno())
         os.kill(os.getpid(), signal.SIGKILL)
     torch.save = dying_save
     with torch.no_grad():
@@ -134,7 +134,8 @@ def test_kill_during_save_leaves_previous_checkpoint(tmp_path):
     assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
     # the half-written temporary is there, next to an intact previous checkpoint
     leftovers = [p for p in tmp_path.iterdir() if p.name != "last.pt"]
-    assert leftovers and leftovers[0].stat().st_size > 0
+    assert len(leftovers) == 1 and leftovers[0].stat().st_size > 0
+    assert leftovers[0].name.startswith(".last.pt.mvg-tmp-")  # what mvg train removes when it restarts
     ckpt = load_checkpoint(path)
     assert ckpt["step"] == 1
     model, _ = load_model(path)
