@@ -1,8 +1,9 @@
 """Checkpoints: atomic save, checked load, and rebuilding the model they hold.
 
 A checkpoint is a ``torch.save`` dict, written to a temporary file and renamed onto its path
-(:func:`mvg.fsutil.atomic_path`), so a crash during a save leaves the previous checkpoint intact.
-It is loaded with ``weights_only=True`` (no arbitrary pickles) and holds:
+(:func:`mvg.fsutil.atomic_file`), so a crash during a save leaves the previous checkpoint intact.
+It is loaded with ``weights_only=True`` (no arbitrary pickles), after :func:`check_archive` has
+checked every member of its zip archive against its CRC, and holds:
 
 ========================  ==================================================================
 ``format``, ``version``   ``"mvg-checkpoint"``, :data:`VERSION`
@@ -113,6 +114,74 @@ def save_checkpoint(
     return path
 
 
+#: How the file of a PyTorch pickle from before PyTorch 1.6 (``_use_new_zipfile_serialization=False``)
+#: begins: pickle protocol 2.
+_LEGACY_START = b"\x80\x02"
+
+
+def _first_bytes(data: bytes) -> str:
+    return " ".join(f"{b:02x}" for b in data[:8])
+
+
+def _text_start(data: bytes) -> str | None:
+    """The first line of ``data`` when it reads as text (UTF-8 without NUL bytes), else None."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:  # a multi-byte character cut at the end of the sample
+        if exc.start < len(data) - 3:
+            return None
+        text = data[: exc.start].decode("utf-8")
+    if "\x00" in text or not text.strip():
+        return None
+    printable = sum(ch.isprintable() or ch in "\n\r\t" for ch in text)
+    return text.strip().splitlines()[0][:40] if printable >= 0.95 * len(text) else None
+
+
+def check_archive(path: str | Path) -> str:
+    """Check that ``path`` is an intact PyTorch checkpoint file before it is unpickled.
+
+    Returns:
+        ``"zip"`` for the zip archive that ``torch.save`` writes (every member read and checked
+        against its CRC), ``"legacy"`` for a pickle of the format before PyTorch 1.6 (which
+        holds no checksums).
+
+    Raises:
+        CheckpointError: naming what the file is: missing, empty, not a torch checkpoint (a
+            text file, or an unknown format), or a damaged archive (truncated, a damaged zip
+            structure, or a member whose CRC fails, named).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file not found")
+    with open(path, "rb") as handle:
+        start = handle.read(512)
+    if not start:
+        raise CheckpointError(f"{path}: empty file (0 bytes), not a checkpoint")
+    if start.startswith(_LEGACY_START):
+        return "legacy"
+    is_zip = start.startswith(b"PK\x03\x04") or zipfile.is_zipfile(path)
+    if not is_zip:
+        line = _text_start(start)
+        what = f"a text file beginning {line!r}" if line is not None else f"unknown format, first bytes {_first_bytes(start)}"
+        raise CheckpointError(f"{path}: not a torch checkpoint ({what})")
+    again = "the file is corrupt; copy or download it again"
+    try:
+        archive = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+        size = path.stat().st_size
+        raise CheckpointError(f"{path}: damaged archive ({size} bytes; truncated, or its zip directory is damaged: {exc}; {again})") from None
+    with archive:
+        for info in archive.infolist():
+            try:
+                with archive.open(info) as member:  # reading to the end checks the CRC
+                    while member.read(1 << 20):
+                        pass
+            except (zipfile.BadZipFile, EOFError, OSError, ValueError, NotImplementedError) as exc:
+                reason = "fails its CRC check" if "CRC" in str(exc) else f"cannot be read ({str(exc)[:1].lower()}{str(exc)[1:]})"
+                raise CheckpointError(f"{path}: damaged archive: member {info.filename!r} {reason} ({again})") from None
+    return "zip"
+
+
 def load_checkpoint(
     path: str | Path, *, map_location: str | torch.device = "cpu", model_name: str | None = None
 ) -> dict[str, Any]:
@@ -124,14 +193,13 @@ def load_checkpoint(
         model_name: if given, the checkpoint must hold this network (e.g. ``"cas_mvsnet"``).
 
     Raises:
-        CheckpointError: the file is missing, unreadable, truncated, not an mvg checkpoint,
-            of a newer format version, or of another model.
+        CheckpointError: the file is missing, not a torch checkpoint, a damaged archive
+            (:func:`check_archive`), not an mvg checkpoint, of a newer format version, or of
+            another model.
     """
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint file not found")
-    if not zipfile.is_zipfile(path):  # what torch.save writes; a truncated file fails here
-        raise CheckpointError(f"{path}: not a readable checkpoint (not a torch archive: corrupt, truncated or another format)")
+    if check_archive(path) != "zip":  # what torch.save writes
+        raise CheckpointError(f"{path}: not a readable checkpoint: saved in PyTorch's legacy format, not by mvg")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except (RuntimeError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, KeyError) as exc:
@@ -206,6 +274,7 @@ def load_model(
 __all__ = [
     "FORMAT",
     "VERSION",
+    "check_archive",
     "load_checkpoint",
     "load_model",
     "restore_model",

@@ -18,7 +18,7 @@ import errno
 import os
 import re
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import BinaryIO
 
@@ -171,6 +171,22 @@ def remove_stale_temps(folder: str | os.PathLike[str]) -> list[Path]:
     return removed
 
 
+def refuse_overwriting(out: str | os.PathLike[str], inputs: Mapping[str, str | os.PathLike[str] | None], *, option: str = "--out") -> None:
+    """Raise ValueError when ``out`` is one of ``inputs`` (``{option: path}``): the same file by
+    its name, through a symlink, ``./``, ``..`` or a hard link. Call it before reading anything."""
+    target = Path(out)
+    for name, given in inputs.items():
+        if given is None:
+            continue
+        source = Path(given)
+        same = os.path.realpath(target) == os.path.realpath(source)
+        if not same and target.exists() and source.exists():
+            with contextlib.suppress(OSError):
+                same = os.path.samefile(target, source)
+        if same:
+            raise ValueError(f"{option}: {target} is the same file as {name} {source}; writing it would replace the input (choose another {option})")
+
+
 __all__ = [
     "TEMP_MARK",
     "atomic_file",
@@ -179,5 +195,6 @@ __all__ = [
     "atomic_write_text",
     "is_stale_temp",
     "make_folder",
+    "refuse_overwriting",
     "remove_stale_temps",
 ]

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
 import textwrap
 import time
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -55,11 +57,32 @@ def test_missing_file(tmp_path):
         load_checkpoint(tmp_path / "nope.pt")
 
 
-@pytest.mark.parametrize("content", [b"", b"garbage" * 100])
-def test_corrupt_file(tmp_path, content):
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"", r"empty file \(0 bytes\)"),
+        (b"garbage" * 100, r"not a torch checkpoint \(a text file beginning 'garbagegarbage"),
+        (bytes(range(256)) * 4, r"not a torch checkpoint \(unknown format, first bytes 00 01 02 03"),
+    ],
+)
+def test_corrupt_file(tmp_path, content, message):
     path = tmp_path / "bad.pt"
     path.write_bytes(content)
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+    with pytest.raises(CheckpointError, match=f"{re.escape(str(path))}: {message}"):
+        load_checkpoint(path)
+
+
+def test_a_bit_flipped_inside_a_tensor_is_refused_naming_the_member(tmp_path):
+    """torch.load reads a zip member whose bytes changed without a word; its CRC does not match."""
+    path = save_checkpoint(tmp_path / "a.pt", _tiny())
+    with zipfile.ZipFile(path) as archive:
+        info = archive.getinfo(next(n for n in archive.namelist() if n.endswith("/data/0")))
+    data = bytearray(path.read_bytes())
+    name_len, extra_len = (int.from_bytes(data[info.header_offset + i : info.header_offset + i + 2], "little") for i in (26, 28))
+    data[info.header_offset + 30 + name_len + extra_len + info.file_size // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    torch.load(path, weights_only=True)  # no complaint from torch
+    with pytest.raises(CheckpointError, match=re.escape(f"{path}: damaged archive: member {info.filename!r} fails its CRC check")):
         load_checkpoint(path)
 
 

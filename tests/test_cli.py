@@ -264,7 +264,7 @@ def _one_view_scene(root: Path) -> Path:
     ("case", "message"),
     [
         ("missing_ckpt", "checkpoint file not found"),
-        ("corrupt_ckpt", "not a readable checkpoint"),
+        ("corrupt_ckpt", r"corrupt\.pt: not a torch checkpoint \(unknown format"),
         ("other_model", "checkpoint of model 'mvsnet', expected 'cas_mvsnet'"),
         ("density", r"density: expected a fraction in \[0, 1\], got 1.5"),
         ("unknown_model", "unknown name 'resnet'"),

@@ -6,6 +6,10 @@
   intact and no temporary file left. The faults are injected where the atomic writes open their
   temporary file (:func:`mvg.fsutil._open_temp`); a real file-size limit (``ulimit -f``, the
   kernel's EFBIG) runs in a subprocess.
+- ``mvg import-weights`` refuses an output that is its input (by name, ``./``, ``..``, a symlink
+  or a hard link) before reading anything, and damaged upstream files (a bit flipped inside a
+  tensor of the zip archive, a damaged header or directory, a truncated, empty, text or random
+  file, NaN or inf weights), each named for what it is.
 - ``mvg train`` killed with SIGKILL while it writes its checkpoint (hooked to the write, and at a
   random moment) leaves the previous checkpoint intact, and the restarted run (``--resume`` or a
   fresh start in the same folder) removes the temporary file the kill left, and nothing else.
@@ -23,6 +27,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +39,7 @@ from mvg import fsutil
 from mvg.checkpoint import load_checkpoint
 from mvg.cli import main
 from mvg.errors import EXIT_IO, WriteError
+from mvg.weights import import_weights
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -294,6 +300,146 @@ def test_a_real_file_size_limit_is_the_same_one_line_error(upstream, tmp_path):
     lines = [line for line in proc.stderr.splitlines() if line and not LOG_LINE.match(line)]
     assert lines == [f"mvg import-weights: error: {out}: cannot write: file too large (the file-size limit, ulimit -f)"]
     assert sorted(tmp_path.iterdir()) == []
+
+
+# --- import-weights: its own input as the output ------------------------------------------------
+
+
+@pytest.mark.parametrize("variant", ["identical", "dot", "dotdot", "symlinked output", "symlinked input", "hard link"])
+def test_import_weights_refuses_to_overwrite_its_input(variant, upstream, tmp_path, monkeypatch, capsys):
+    original = upstream.read_bytes()
+    ckpt = tmp_path / "upstream.ckpt"
+    ckpt.write_bytes(original)
+    out: Path | str = ckpt
+    if variant == "dot":
+        monkeypatch.chdir(tmp_path)
+        ckpt, out = Path("upstream.ckpt"), "./upstream.ckpt"
+    elif variant == "dotdot":
+        (tmp_path / "sub").mkdir()
+        out = tmp_path / "sub" / ".." / "upstream.ckpt"
+    elif variant == "symlinked output":
+        out = tmp_path / "link.pt"
+        out.symlink_to(ckpt)
+    elif variant == "symlinked input":
+        link = tmp_path / "link.ckpt"
+        link.symlink_to(ckpt)
+        ckpt = link
+    elif variant == "hard link":
+        out = tmp_path / "hard.pt"
+        os.link(ckpt, out)
+    capsys.readouterr()
+    assert main(["import-weights", "--format", FORMAT, "--ckpt", str(ckpt), "--out", str(out)]) == 2
+    line = _error_line(capsys)
+    assert line.startswith("mvg import-weights: error: --out: ") and "is the same file as --ckpt" in line, line
+    assert (tmp_path / "upstream.ckpt").read_bytes() == original and not _leftovers(tmp_path)
+
+
+# --- import-weights: damaged upstream files -----------------------------------------------------
+
+
+def _member_data(path: Path, member: str) -> tuple[int, int]:
+    """Offset and size of a stored zip member's bytes in ``path``."""
+    with zipfile.ZipFile(path) as archive:
+        info = archive.getinfo(member)
+    raw = path.read_bytes()
+    name_len = int.from_bytes(raw[info.header_offset + 26 : info.header_offset + 28], "little")
+    extra_len = int.from_bytes(raw[info.header_offset + 28 : info.header_offset + 30], "little")
+    return info.header_offset + 30 + name_len + extra_len, info.file_size
+
+
+def _damage(upstream: Path, tmp_path: Path, kind: str) -> tuple[Path, str]:
+    """A copy of ``upstream`` damaged as ``kind``; and the pattern its refusal must match."""
+    data = bytearray(upstream.read_bytes())
+    path = tmp_path / "damaged.ckpt"
+    with zipfile.ZipFile(upstream) as archive:
+        members = archive.namelist()
+    tensor = next(m for m in members if m.endswith("/data/0"))
+    if kind == "bit flipped in a tensor":
+        offset, size = _member_data(upstream, tensor)
+        data[offset + size // 2] ^= 0x04
+        expected = f"damaged archive: member {tensor!r} fails its CRC check"
+    elif kind == "damaged local header":
+        offset = zipfile.ZipFile(upstream).getinfo(tensor).header_offset
+        data[offset : offset + 4] = b"PK\x00\x00"
+        expected = f"damaged archive: member {tensor!r} cannot be read"
+    elif kind == "damaged central directory":
+        data[-22:] = bytes(22)
+        expected = "damaged archive"
+    elif kind == "truncated":
+        del data[len(data) // 2 :]
+        expected = "damaged archive"
+    elif kind == "empty":
+        data = bytearray()
+        expected = r"empty file \(0 bytes\)"
+    elif kind == "text":
+        data = bytearray(b"epoch: 14\nlr: 0.001\n" * 30)
+        expected = r"not a torch checkpoint \(a text file beginning 'epoch: 14'\)"
+    else:  # random bytes
+        data = bytearray(random.Random(30).randbytes(4096))
+        expected = r"not a torch checkpoint \(unknown format"
+    path.write_bytes(bytes(data))
+    return path, expected
+
+
+@pytest.mark.parametrize(
+    "kind",
+    ["bit flipped in a tensor", "damaged local header", "damaged central directory", "truncated", "empty", "text", "random bytes"],
+)
+def test_a_damaged_upstream_file_is_named_for_what_it_is(kind, upstream, tmp_path, capsys):
+    path, expected = _damage(upstream, tmp_path, kind)
+    out = tmp_path / "imported.pt"
+    capsys.readouterr()
+    assert main(["import-weights", "--format", FORMAT, "--ckpt", str(path), "--out", str(out)]) == 2
+    line = _error_line(capsys)
+    assert re.search(expected, line) and str(path) in line, line
+    assert "trust-pickle" not in line  # only for a file that really holds other objects
+    assert not out.exists()
+
+
+def test_the_flipped_bit_imports_silently_without_the_check(upstream, tmp_path, monkeypatch):
+    """What the CRC check catches: torch reads the damaged member without a word, and the network
+    gets one weight that differs from the clean import."""
+    path, _ = _damage(upstream, tmp_path, "bit flipped in a tensor")
+    monkeypatch.setattr("mvg.checkpoint.check_archive", lambda path: "zip")
+    damaged, clean = import_weights(path, FORMAT).state_dict(), import_weights(upstream, FORMAT).state_dict()
+    differing = [key for key in clean if not torch.equal(clean[key], damaged[key])]
+    assert len(differing) == 1
+    assert int((clean[differing[0]] != damaged[differing[0]]).sum()) == 1
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_non_finite_weights_are_refused_naming_the_tensor(value, tmp_path, capsys):
+    fixture = torch.load(UPSTREAM_FIXTURE, weights_only=True)
+    state = dict(fixture["state_dict"])
+    key = "module.feature.conv2.conv.weight"
+    state[key] = state[key].clone()
+    state[key].view(-1)[[3, 7]] = value
+    path = tmp_path / "diverged.ckpt"
+    torch.save({"epoch": 1, "model": state}, path)
+    capsys.readouterr()
+    assert main(["import-weights", "--format", FORMAT, "--ckpt", str(path), "--out", str(tmp_path / "o.pt")]) == 2
+    kind = "NaN" if value != value else "inf"
+    assert _error_line(capsys) == (
+        f"mvg import-weights: error: {path}: weight {key!r} holds 2 non-finite values ({kind} among its "
+        f"{state[key].numel()}); the checkpoint is damaged or its training diverged"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["diverged.ckpt"]
+
+
+def test_trust_pickle_is_suggested_for_pickled_objects_and_the_legacy_format(upstream, tmp_path, capsys):
+    import argparse
+
+    payload = torch.load(upstream, weights_only=True)
+    pickled = tmp_path / "with_args.ckpt"
+    torch.save({**payload, "args": argparse.Namespace(lr=1e-3)}, pickled)
+    legacy = tmp_path / "legacy.ckpt"
+    torch.save(payload, legacy, _use_new_zipfile_serialization=False)
+    for path, says in ((pickled, "holds pickled Python objects beyond tensors"), (legacy, "saved in PyTorch's legacy format")):
+        capsys.readouterr()
+        assert main(["import-weights", "--format", FORMAT, "--ckpt", str(path), "--out", str(tmp_path / "o.pt")]) == 2
+        line = _error_line(capsys)
+        assert says in line and "pass --trust-pickle" in line, line
+    assert main(["import-weights", "--format", FORMAT, "--trust-pickle", "--ckpt", str(legacy), "--out", str(tmp_path / "o.pt")]) == 0
 
 
 # --- mvg train killed with SIGKILL while it writes its checkpoint --------------------------------

@@ -33,8 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Write the blend checkpoint; print where it is."""
     from mvg.checkpoint import save_checkpoint
+    from mvg.fsutil import refuse_overwriting
     from mvg.models.blend import blend_from_checkpoint, blend_run_config
 
+    refuse_overwriting(args.out, {"--network": args.network})
     model, ckpt = blend_from_checkpoint(args.network, width=args.width, levels=args.levels, prior=args.prior)
     config = blend_run_config(ckpt.get("config"), model, args.out.with_suffix(""))
     path = save_checkpoint(args.out, model, config=config, extra={"blend_of": str(args.network)})

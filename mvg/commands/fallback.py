@@ -30,8 +30,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Write the combined checkpoint; print where it is."""
     from mvg.checkpoint import save_checkpoint
+    from mvg.fsutil import refuse_overwriting
     from mvg.models.fallback import fallback_from_checkpoints, fallback_run_config
 
+    refuse_overwriting(args.out, {"--guided": args.guided, "--unguided": args.unguided})
     model, guided = fallback_from_checkpoints(args.guided, args.unguided)
     extra = {"fallback_of": {"guided": str(args.guided), "unguided": str(args.unguided)}}
     config = fallback_run_config(guided.get("config"), model, args.out.with_suffix(""))

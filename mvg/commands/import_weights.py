@@ -8,7 +8,8 @@ The result holds weights only (no optimizer state) and the mvg configuration tha
 upstream model; ``mvg eval --ckpt``, ``mvg reconstruct --ckpt`` and ``mvg train --init`` take it.
 ``--guided`` builds the guided variant (needed for the paper authors' guided checkpoints; with
 an unguided upstream checkpoint it starts a guided network from its weights). Nothing is written
-when the checkpoint does not fit the format.
+when the checkpoint does not fit the format, is damaged (a zip member whose CRC fails, a NaN or
+inf weight) or when ``--out`` is the ``--ckpt`` file itself.
 """
 
 from __future__ import annotations
@@ -37,8 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Convert, write, and print what was written."""
+    from mvg.fsutil import refuse_overwriting
     from mvg.weights import import_weights, write_imported
 
+    refuse_overwriting(args.out, {"--ckpt": args.ckpt})  # before anything is read or written
     model = import_weights(args.ckpt, args.format, guided=args.guided, trust_pickle=args.trust_pickle)
     path = write_imported(model, args.out, source=args.ckpt, format=args.format)
     count = sum(t.numel() for t in model.state_dict().values())

@@ -102,7 +102,8 @@ def import_weights(
         **config: mvg ``Config`` fields that override the ones derived from the upstream model.
 
     Raises:
-        CheckpointError: the file is not readable, or its keys or shapes do not fit the format
+        CheckpointError: the file is not readable (empty, not a torch checkpoint, a damaged
+            archive), a weight holds NaN or inf, or its keys or shapes do not fit the format
             (the message names them, and the format the keys look like if another).
     """
     from mvg.weights.common import read_upstream_state_dict
@@ -125,9 +126,10 @@ def build_imported(
     """:func:`import_weights` on a state dict already read (keys as stored, or prefix-stripped)."""
     from mvg.errors import CheckpointError
     from mvg.models import build_model
-    from mvg.weights.common import ConversionError, load_converted, strip_prefixes
+    from mvg.weights.common import ConversionError, check_finite, load_converted, strip_prefixes
 
     module = module or format_module(format)
+    check_finite(state, path)
     stored = state
     raw_keys = getattr(module, "RAW_KEYS", False)
     if not raw_keys:

@@ -40,15 +40,23 @@ def read_upstream_state_dict(path: str | Path, *, trust_pickle: bool = False) ->
     """The tensors of an upstream checkpoint file.
 
     Upstream scripts save ``torch.save({"epoch", "model", "optimizer"})`` or a bare state dict.
-    The file is read with ``weights_only=True`` (tensors and plain data only); ``trust_pickle``
-    allows arbitrary pickled objects (only for files from a source you trust).
+    The file is checked first (:func:`mvg.checkpoint.check_archive`: an empty file, one that is
+    not a torch checkpoint and a damaged archive are refused, each named), then read with
+    ``weights_only=True`` (tensors and plain data only); ``trust_pickle`` allows arbitrary pickled
+    objects (only for files from a source you trust), and files in PyTorch's legacy format.
 
     Returns:
         ``{key: tensor}`` of the model weights, keys as stored (see :func:`strip_prefixes`).
     """
+    from mvg.checkpoint import check_archive
+
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint file not found")
+    kind = check_archive(path)  # missing, empty, not a checkpoint, damaged: said before unpickling
+    if kind == "legacy" and not trust_pickle:
+        raise CheckpointError(
+            f"{path}: saved in PyTorch's legacy format (before PyTorch 1.6), which cannot be read without "
+            "unpickling arbitrary objects; if you trust its source, pass --trust-pickle (trust_pickle=True)"
+        )
     try:
         payload = torch.load(path, map_location="cpu", weights_only=not trust_pickle)
     except pickle.UnpicklingError as exc:
@@ -62,6 +70,21 @@ def read_upstream_state_dict(path: str | Path, *, trust_pickle: bool = False) ->
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CheckpointError(f"{path}: not a readable torch checkpoint: {first}") from None
     return _state_dict_of(payload, path)
+
+
+def check_finite(state: Mapping[str, Any], path: Path | str) -> None:
+    """Raise :class:`CheckpointError` naming the first floating-point tensor of ``state`` that
+    holds NaN or inf (and how many values), a damaged or diverged checkpoint."""
+    for key, value in state.items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point():
+            bad = ~torch.isfinite(value)
+            if bool(bad.any()):
+                count = int(bad.sum())
+                kinds = [name for name, found in (("NaN", torch.isnan(value)), ("inf", torch.isinf(value))) if bool(found.any())]
+                raise CheckpointError(
+                    f"{path}: weight {key!r} holds {count} non-finite value{'s' if count > 1 else ''} "
+                    f"({' and '.join(kinds)} among its {value.numel()}); the checkpoint is damaged or its training diverged"
+                )
 
 
 def _state_dict_of(payload: Any, path: Path) -> dict[str, torch.Tensor]:
@@ -190,6 +213,7 @@ def load_converted(
 __all__ = [
     "COST_REG_ENCODER",
     "ConversionError",
+    "check_finite",
     "load_converted",
     "negate_scores",
     "read_upstream_state_dict",
