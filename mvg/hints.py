@@ -111,6 +111,7 @@ def _to_numpy(x: Any, name: str, dtype: type | None) -> np.ndarray:
     try:
         arr = np.asarray(x)
     except (TypeError, ValueError) as exc:
+        _refuse_ragged(x, name)
         raise TypeError(f"{name}: expected an array or tensor, got {type(x).__name__}") from exc
     if arr.dtype == np.bool_ or not (
         np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
@@ -119,6 +120,62 @@ def _to_numpy(x: Any, name: str, dtype: type | None) -> np.ndarray:
             f"{name}: expected a real floating-point or integer array, got dtype {arr.dtype}"
         )
     return np.ascontiguousarray(arr, dtype=dtype)
+
+
+def _refuse_ragged(x: Any, name: str) -> None:
+    """Raise ValueError naming two elements of differing shapes when ``x`` is a list or tuple of
+    arrays (or tensors) that do not stack into one array."""
+    if not isinstance(x, (list, tuple)) or not x:
+        return
+    shapes = []
+    for item in x:
+        shape = getattr(item, "shape", None)
+        if shape is None:
+            return
+        shapes.append(tuple(int(n) for n in shape))
+    first = shapes[0]
+    other = next((i for i, shape in enumerate(shapes) if shape != first), None)
+    if other is not None:
+        raise ValueError(
+            f"{name}: the {type(x).__name__}'s elements differ in shape: {name}[0] is {_shape_str(first)}, "
+            f"{name}[{other}] is {_shape_str(shapes[other])} (every element must have the same shape)"
+        )
+
+
+#: Integer image dtypes and the value of full intensity in each: :func:`_unit_image` divides by it.
+IMAGE_FULL_SCALE = {"uint8": 255.0, "uint16": 65535.0}
+
+
+def _unit_image(x: Any, name: str) -> np.ndarray:
+    """An image (array or tensor, any shape) as float32 with 1 = full intensity, the conversion of
+    every function that takes images (also :mod:`mvg.infer`'s): ``uint8`` divided by 255,
+    ``uint16`` by 65535 (:data:`IMAGE_FULL_SCALE`); floating-point values as they are (they are
+    expected in [0, 1]); other integer types, whose full intensity is not known, are refused."""
+    arr = _to_numpy(x, name, None)
+    if np.issubdtype(arr.dtype, np.integer):
+        scale = IMAGE_FULL_SCALE.get(arr.dtype.name)
+        if scale is None:
+            raise TypeError(
+                f"{name}: expected uint8 (0-255), uint16 (0-65535) or floating-point (0-1) images, got dtype {arr.dtype}"
+            )
+        return np.ascontiguousarray(arr, dtype=np.float32) / np.float32(scale)
+    return np.ascontiguousarray(arr, dtype=np.float32)
+
+
+def _check_focal_lengths(intrinsics: np.ndarray, name: str) -> None:
+    """Refuse pixel intrinsics ``[..,3,3]`` with a focal length ``<= 0`` (``fx`` is ``[0,0]``,
+    ``fy`` ``[1,1]``), naming the first such matrix: mvg's cameras look along ``+z`` with ``x``
+    right and ``y`` down, so a negative focal length is a mirrored camera that no pose or image
+    convention of mvg reads. Non-finite entries are left to the caller's own check."""
+    fx, fy = intrinsics[..., 0, 0], intrinsics[..., 1, 1]
+    bad = np.argwhere((fx <= 0) | (fy <= 0))
+    if bad.size:
+        index = tuple(int(i) for i in bad[0])
+        where = f"{name}[{', '.join(str(i) for i in index)}]" if index else name
+        raise ValueError(
+            f"{where}: focal lengths fx = {float(fx[index]):g}, fy = {float(fy[index]):g}; expected fx > 0 and fy > 0 "
+            "in pixels (x right, y down, looking along +z; flip a mirrored image's pixels instead)"
+        )
 
 
 #: Float rounding of poses or world points, as a fraction of the cameras' (points') spread, above
@@ -304,6 +361,8 @@ def _cameras(
         raise ValueError(
             f"{name}: expected {what} of shape {_shape_str(expected)}, got {_shape_str(arr.shape)}"
         )
+    if size == 3:
+        _check_focal_lengths(arr, name)
     return arr.reshape(-1, lead[-1], size, size)
 
 
@@ -519,6 +578,7 @@ def filter_hints(
     views = k_arr.shape[-3]
     if views == 0:
         raise ValueError("intrinsics: expected at least one view (V >= 1), got V = 0")
+    _check_focal_lengths(k_arr, "intrinsics")
     k = np.ascontiguousarray(k_arr.reshape(-1, views, 3, 3))
     src = None
     if source is not None:
@@ -561,9 +621,17 @@ def _check_positive(name: str, value: Any, what: str) -> float:
     return float(value)
 
 
+#: Largest count (neighbours, window side, image side) a call may pass: beyond any image, and
+#: within every platform's size type, so that the core's conversion of its arguments never fails.
+MAX_COUNT = 2**32 - 1
+
+
 def _check_count(name: str, value: Any, what: str, *, minimum: int = 1, odd: bool = False) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum or (odd and value % 2 == 0):
-        raise ValueError(f"{name}: expected {what}, got {value!r}")
+    """An integer in ``[minimum, MAX_COUNT]`` (odd if asked); ``what`` describes it in the error,
+    which also names the largest value."""
+    integral = not isinstance(value, bool) and isinstance(value, numbers.Integral)
+    if not integral or not minimum <= value <= MAX_COUNT or (odd and value % 2 == 0):
+        raise ValueError(f"{name}: expected {what} (at most {MAX_COUNT}), got {value!r}")
     return int(value)
 
 
@@ -600,7 +668,8 @@ def bilateral_fill(
 
     Args:
         hints: ``[H,W]`` or ``[B,H,W]`` (numpy or torch); finite values ``> 0`` are hints.
-        image: ``[3,H,W]`` or ``[B,3,H,W]`` RGB (0-1) of the hints' view.
+        image: ``[3,H,W]`` or ``[B,3,H,W]`` RGB of the hints' view: floating-point in [0, 1],
+            or ``uint8`` / ``uint16``, divided by 255 / 65535 (other integer types are refused).
         guide: ``None``, or a depth map shaped like ``hints``.
         neighbors: hints per fit (>= 1); spatial, color, guide_sigma: scales (> 0);
         ridge: slope penalty (>= 0); color_window: odd box side (>= 1).
@@ -624,7 +693,7 @@ def bilateral_fill(
     stack = maps if batched else maps[None]
     b, height, width = stack.shape
     want = (b, 3, height, width) if batched else (3, height, width)
-    pictures = _to_numpy(image, "image", np.float32)
+    pictures = _unit_image(image, "image")
     if pictures.shape != want:
         raise ValueError(f"image: expected {_shape_str(want)} (RGB of the hints' view), got {_shape_str(pictures.shape)}")
     guides = None
@@ -691,6 +760,7 @@ def points_to_hints(
     if not fits or k.shape[-2:] != (3, 3) or 0 in lead[-1:]:
         want = f"[{cloud.shape[0]}, V, 3, 3] for [B, N, 3] points" if batched else "[3, 3] or [V, 3, 3] for [N, 3] points"
         raise ValueError(f"intrinsics: expected pixel intrinsics {want}, got shape {_shape_str(k.shape)}")
+    _check_focal_lengths(k, "intrinsics")
     poses = _camera_matrices(cam_from_world, "cam_from_world")
     if poses.shape != (*lead, 4, 4):
         raise ValueError(

@@ -11,10 +11,14 @@ the sparse depth measured in them, without writing a scene folder.
     scene = estimator.reconstruct(images, intrinsics, cam_from_world, sparse_depth)
     scene.cloud.points, scene.depths[3].depth           # fused world points; frame 3's depth
 
-``images [V,H,W,3]`` (uint8, or float in [0, 1]; RGB), ``intrinsics [V,3,3]``, ``cam_from_world
-[V,4,4]`` and ``sparse_depth [V,H,W]`` (or ``[H,W]``: the reference's alone; 0, negative or not
-finite = no measurement), numpy or torch; view 0 is the reference, the others its sources. Depth
-is along each camera's optical axis, in the units of the poses' translations.
+``images [V,H,W,3]`` (uint8 or uint16, divided by 255 or 65535, or float in [0, 1]; RGB),
+``intrinsics [V,3,3]`` (focal lengths > 0), ``cam_from_world [V,4,4]`` and ``sparse_depth
+[V,H,W]`` (or ``[H,W]``: the reference's alone; 0, negative or not finite = no measurement),
+numpy or torch; view 0 is the reference, the others its sources. Depth is along each camera's
+optical axis, in the units of the poses' translations: any units whose depths float32 holds
+(:data:`DEPTH_LIMITS`), since a scene far from unit scale is scaled by a power of two before the
+network sees it and its depth scaled back (:func:`scene_scale`; scenes whose far depth lies
+within :data:`UNSCALED_FAR_DEPTHS` run as given).
 
 The hints are made as ``mvg eval`` makes them for the checkpoint's hint mode (:mod:`mvg.hints`):
 ``"g"`` the reference's own sparse depth, ``"mvg"`` every view's aggregated into the reference,
@@ -30,6 +34,7 @@ depth.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +45,7 @@ import torch
 import torch.nn.functional as F
 
 from mvg.evaluate import restart_random_draws
-from mvg.hints import _camera_matrices, _to_numpy
+from mvg.hints import _camera_matrices, _check_focal_lengths, _to_numpy, _unit_image
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +55,15 @@ PAD_MULTIPLE = 32
 #: How far the last rows of intrinsics ``[3,3]`` and poses ``[4,4]`` may be from ``[0, 0, 1]`` and
 #: ``[0, 0, 0, 1]`` (the hint core's tolerances, ``rust/mvg-core/src/camera.rs``).
 LAST_ROW_TOLERANCE = {3: 1e-6, 4: 1e-3}
+#: Depths a call takes (sparse depth, ``depth_range``): those float32, the type of the depth maps,
+#: holds at full precision (its smallest normal number to its largest).
+DEPTH_LIMITS = (float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max))
+#: A scene whose far depth (``depth_range``'s max) lies within these bounds runs as given. Far
+#: outside them the networks' float32 arithmetic overflows or underflows (all-NaN depth at 1e20
+#: or 1e-20 units), so the scene is scaled by the power of two that brings its far depth nearest
+#: to 1 (hints, range and camera translations together, which MVS depth follows exactly; a power
+#: of two changes no digit) and the depth scaled back: :func:`scene_scale`.
+UNSCALED_FAR_DEPTHS = (1e-4, 1e8)
 
 
 @dataclass(frozen=True)
@@ -87,18 +101,14 @@ class Reconstruction:
 
 
 def _images(images: Any) -> np.ndarray:
-    """``images [V,H,W,3]`` as float32 in [0, 1]."""
-    arr = _to_numpy(images, "images", None)
-    if arr.ndim != 4 or arr.shape[-1] != 3:
-        hint = " (channels first? pass images.permute(0, 2, 3, 1))" if arr.ndim == 4 and arr.shape[1] == 3 else ""
-        raise ValueError(f"images: expected [V, H, W, 3] RGB images, got shape {list(arr.shape)}{hint}")
-    if arr.shape[0] < 2:
-        raise ValueError(f"images: expected at least 2 views (the reference and a source), got {arr.shape[0]}")
-    if arr.dtype == np.uint8:
-        return arr.astype(np.float32) / 255.0
-    if np.issubdtype(arr.dtype, np.integer):
-        raise TypeError(f"images: expected uint8 or floating-point images, got dtype {arr.dtype}")
-    out = arr.astype(np.float32)
+    """``images [V,H,W,3]`` (or a list of ``[H,W,3]``) as float32 in [0, 1]: ``uint8`` / 255,
+    ``uint16`` / 65535 (:func:`mvg.hints._unit_image`), floats as they are."""
+    out = _unit_image(images, "images")
+    if out.ndim != 4 or out.shape[-1] != 3:
+        hint = " (channels first? pass images.permute(0, 2, 3, 1))" if out.ndim == 4 and out.shape[1] == 3 else ""
+        raise ValueError(f"images: expected [V, H, W, 3] RGB images, got shape {list(out.shape)}{hint}")
+    if out.shape[0] < 2:
+        raise ValueError(f"images: expected at least 2 views (the reference and a source), got {out.shape[0]}")
     if not np.isfinite(out).all():
         raise ValueError("images: expected finite values, found NaN or inf")
     if out.min() < 0.0 or out.max() > 1.0:
@@ -120,12 +130,22 @@ def _cameras(x: Any, name: str, views: int, size: int) -> np.ndarray:
     if bad.size:
         what = "a pixel intrinsic matrix" if size == 3 else "a rigid 4x4 pose"
         raise ValueError(f"{name}[{bad[0]}]: last row is {arr[bad[0], -1].tolist()}; expected {last.tolist()} ({what})")
+    if size == 3:
+        _check_focal_lengths(arr, name)
     return arr
 
 
 def _sparse_depth(x: Any, views: int, height: int, width: int) -> np.ndarray:
-    """``sparse_depth`` as float32 ``[V,H,W]`` with every non-measurement 0."""
-    arr = _to_numpy(x, "sparse_depth", np.float32)
+    """``sparse_depth`` as float32 ``[V,H,W]`` with every non-measurement 0; measurements that
+    float32 cannot hold (outside :data:`DEPTH_LIMITS`) are refused."""
+    given = _to_numpy(x, "sparse_depth", None)
+    measured = given[np.isfinite(given) & (given > 0)]
+    if measured.size and not DEPTH_LIMITS[0] <= float(measured.min()) <= float(measured.max()) <= DEPTH_LIMITS[1]:
+        raise ValueError(
+            f"sparse_depth: measurements from {float(measured.min()):g} to {float(measured.max()):g}; float32 depth "
+            f"holds [{DEPTH_LIMITS[0]:.3g}, {DEPTH_LIMITS[1]:.3g}] (pass the scene in other units)"
+        )
+    arr = np.ascontiguousarray(given, dtype=np.float32)
     if arr.shape == (height, width):
         arr = np.concatenate([arr[None], np.zeros((views - 1, height, width), np.float32)])
     if arr.shape != (views, height, width):
@@ -143,7 +163,22 @@ def _check_range(depth_range: Any) -> tuple[float, float]:
         raise ValueError(f"depth_range: expected (min, max), got {depth_range!r}") from None
     if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
         raise ValueError(f"depth_range: expected (min, max) with 0 < min < max, got ({lo:g}, {hi:g})")
+    if not DEPTH_LIMITS[0] <= lo < hi <= DEPTH_LIMITS[1]:
+        raise ValueError(
+            f"depth_range: expected (min, max) within [{DEPTH_LIMITS[0]:.3g}, {DEPTH_LIMITS[1]:.3g}], what float32 "
+            f"depth holds, got ({lo:g}, {hi:g}) (pass the scene in other units)"
+        )
     return lo, hi
+
+
+def scene_scale(depth_range: tuple[float, float]) -> float:
+    """The factor (a power of two) by which :class:`DepthEstimator` scales a scene of
+    ``depth_range`` before its network sees it: 1 when the far depth lies within
+    :data:`UNSCALED_FAR_DEPTHS`, else the power of two that brings it nearest to 1."""
+    far = depth_range[1]
+    if UNSCALED_FAR_DEPTHS[0] <= far <= UNSCALED_FAR_DEPTHS[1]:
+        return 1.0
+    return math.ldexp(1.0, -round(math.log2(far)))
 
 
 def _choose_range(given: Any, found: tuple[float, float] | None, *, sparse_given: bool) -> tuple[float, float]:
@@ -264,6 +299,7 @@ class DepthEstimator:
         """Depth of view 0 from ``images [V,H,W,3]``, ``intrinsics [V,3,3]``, ``cam_from_world
         [V,4,4]`` and ``sparse_depth [V,H,W]`` or ``[H,W]`` (see the module docs); ``depth_range``
         ``(min, max)`` or None (from the hints; then ``sparse_depth`` must hold some)."""
+        from mvg.commands.eval import is_baseline
         from mvg.data.sample import depth_range_from
         from mvg.evaluate import predict
 
@@ -284,10 +320,20 @@ class DepthEstimator:
             hints = sparse[0]
         lo, hi = _choose_range(depth_range, found, sparse_given=sparse is not None)
         if self.guidance != "none" and not hints.any():
-            log.info("no hint reaches the reference view: the network runs without hints")
-        batch = self._batch(rgb, k, pose, hints, (lo, hi))
+            if is_baseline(self.model):
+                log.warning("no hint reaches the reference view: the %s baseline fills nothing (zero depth)", self.model.name)
+            else:
+                log.info("no hint reaches the reference view: the network runs without hints")
+        scale = scene_scale((lo, hi))
+        batch = self._batch(rgb, k, pose, hints, (lo, hi), scale=scale)
         _, outputs = next(predict(self.model, [batch], device=self.device, amp=self.amp, progress=False))
         out = {name: outputs[name][0, :height, :width].contiguous() for name in ("depth", "confidence")}
+        if scale != 1.0:
+            depth = out["depth"]  # scaled back by a power of two (exact), which float32 may not hold
+            out["depth"] = (depth.to(torch.float64) * (1.0 / scale)).to(depth.dtype)
+        invalid = int((~torch.isfinite(out["depth"])).sum())
+        if invalid:
+            log.warning("%d of %d depth values are not finite (depth range %g to %g)", invalid, height * width, lo, hi)
         out["hints"] = torch.from_numpy(np.ascontiguousarray(hints))
         kind: dict[str, Any] = (
             {name: value.to(images.device) for name, value in out.items()}
@@ -297,17 +343,30 @@ class DepthEstimator:
         return DepthPrediction(kind["depth"], kind["confidence"], kind["hints"], (lo, hi))
 
     def _batch(
-        self, rgb: np.ndarray, k: np.ndarray, pose: np.ndarray, hints: np.ndarray, depth_range: tuple[float, float]
+        self,
+        rgb: np.ndarray,
+        k: np.ndarray,
+        pose: np.ndarray,
+        hints: np.ndarray,
+        depth_range: tuple[float, float],
+        *,
+        scale: float = 1.0,
     ) -> dict[str, torch.Tensor]:
         """The collated one-sample batch ``mvg eval`` would build, padded to :data:`PAD_MULTIPLE`:
         ``images [1,V,3,H',W']``, ``intrinsics [1,V,3,3]``, ``cam_from_world [1,V,4,4]`` (in the
         reference camera's frame), ``ref_cam_from_world [1,4,4]``,
-        ``depth_values [1,D]``, ``depth_min [1]``, ``depth_max [1]``, ``hints [1,1,H',W']``."""
+        ``depth_values [1,D]``, ``depth_min [1]``, ``depth_max [1]``, ``hints [1,1,H',W']``; with
+        the scene scaled by ``scale`` (hints, depth range and translations; :func:`scene_scale`)."""
         from mvg.data.sample import depth_hypotheses, poses_from_reference
 
         height, width = rgb.shape[1:3]
         pad_h, pad_w = _round_up(height, PAD_MULTIPLE), _round_up(width, PAD_MULTIPLE)
         lo, hi = depth_range
+        if scale != 1.0:
+            lo, hi = lo * scale, hi * scale
+            hints = (hints.astype(np.float64) * scale).astype(np.float32)
+            pose = pose.copy()
+            pose[:, :3, 3] *= scale
         images = torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2)))
         cam_from_ref, ref_cam_from_world = poses_from_reference(pose)
         return {
@@ -386,4 +445,13 @@ def _check_sources(sources: Mapping[int, Sequence[int]], frames: int) -> dict[in
     return pairs
 
 
-__all__ = ["PAD_MULTIPLE", "DepthEstimator", "DepthPrediction", "Reconstruction", "restart_random_draws"]
+__all__ = [
+    "DEPTH_LIMITS",
+    "PAD_MULTIPLE",
+    "UNSCALED_FAR_DEPTHS",
+    "DepthEstimator",
+    "DepthPrediction",
+    "Reconstruction",
+    "restart_random_draws",
+    "scene_scale",
+]

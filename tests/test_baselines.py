@@ -392,6 +392,19 @@ def test_bilateral_fill_is_exact_on_a_plane_and_keeps_a_depth_step_at_a_colour_e
     np.testing.assert_array_equal(bilateral_fill(one, image), np.full_like(depth, 1.5))
 
 
+def test_bilateral_fill_reads_integer_images_by_their_range() -> None:
+    """A uint8 image is 0-255 and a uint16 one 0-65535: each gives the fill of the same image in
+    [0, 1] (uint8 read as 0-255 colours gave depth off by 0.75 on hints of 1 to 2)."""
+    rng = np.random.default_rng(9)
+    colours = rng.integers(0, 256, (3, 24, 32)).astype(np.uint8)
+    hints = np.zeros((24, 32), np.float32)
+    hints.flat[rng.choice(24 * 32, 40, replace=False)] = 1.0 + rng.random(40).astype(np.float32)
+    expected = bilateral_fill(hints, colours.astype(np.float32) / np.float32(255))
+    np.testing.assert_array_equal(bilateral_fill(hints, colours), expected)
+    np.testing.assert_array_equal(bilateral_fill(hints, colours.astype(np.uint16) * 257), expected)
+    np.testing.assert_array_equal(bilateral_fill(torch.from_numpy(hints), torch.from_numpy(colours)).numpy(), expected)
+
+
 def test_bilateral_fill_errors_name_the_argument() -> None:
     hints, image = np.ones((4, 5), np.float32), np.zeros((3, 4, 5), np.float32)
     with pytest.raises(ValueError, match=r"image: expected \[3, 4, 5\]"):
@@ -404,6 +417,12 @@ def test_bilateral_fill_errors_name_the_argument() -> None:
                         ("color_window", 4), ("guide_sigma", 0.0), ("spatial", float("nan"))):  # fmt: skip
         with pytest.raises(ValueError, match=f"{name}: expected"):
             bilateral_fill(hints, image, **{name: value})
+    for name, value in (("neighbors", 2**70), ("neighbors", 2**32), ("color_window", 2**64 + 1)):
+        with pytest.raises(ValueError, match=f"{name}: expected an (odd )?integer >= 1 \\(at most 4294967295\\), got {value}"):
+            bilateral_fill(hints, image, **{name: value})
+    for dtype in (np.int32, np.int8, np.uint32, np.int64):
+        with pytest.raises(TypeError, match=f"image: expected uint8 \\(0-255\\), uint16 \\(0-65535\\) or floating-point \\(0-1\\) images, got dtype {np.dtype(dtype)}"):
+            bilateral_fill(hints, image.astype(dtype))
     stained = image.copy()
     stained[2, 1, 3] = np.inf
     with pytest.raises(ValueError, match=r"image: expected finite colours, got inf at sample 0, channel 2, row 1, column 3"):

@@ -420,8 +420,10 @@ def _bad_calls():
     d, k, e = _valid_inputs()
     nan_k = k.copy()
     nan_k[1, 0, 0] = np.nan
-    singular = k.copy()
-    singular[2, 1, 1] = 0
+    singular = k.copy()  # positive focal lengths, with the skew of a singular matrix
+    singular[2, 0, 1], singular[2, 1, 0] = k[2, 1, 1], k[2, 0, 0]
+    mirrored = k.copy()
+    mirrored[1, 0, 0] *= -1
     nan_e = e.copy()
     nan_e[1, 0, 3] = np.inf
     scaled = e.copy()
@@ -439,6 +441,16 @@ def _bad_calls():
          ["intrinsics", "view 1", "NaN"]),
         ("singular intrinsics", lambda: H.aggregate_hints(d, singular, e), ValueError,
          ["intrinsics", "view 2", "singular"]),
+        ("negative focal length", lambda: H.aggregate_hints(d, mirrored, e), ValueError,
+         ["intrinsics[1]: focal lengths fx = -", "expected fx > 0 and fy > 0"]),
+        ("negative focal length, filter", lambda: H.filter_hints(agg, mirrored, e, source=np.zeros(agg.shape, np.int32)),
+         ValueError, ["intrinsics[1]: focal lengths fx = -"]),
+        ("negative focal length, points", lambda: H.points_to_hints(np.ones((2, 3)), mirrored, e, (12, 16)),
+         ValueError, ["intrinsics[1]: focal lengths fx = -"]),
+        ("zero focal length", lambda: H.aggregate_hints(d, k * [[[1.0], [0.0], [1.0]]], e), ValueError,
+         ["intrinsics[0]: focal lengths", "fy = 0"]),
+        ("huge image side", lambda: H.points_to_hints(np.ones((2, 3)), k, e, (2**70, 16)), ValueError,
+         ["size: expected", "at most 4294967295"]),
         ("non-finite pose", lambda: H.aggregate_hints(d, k, nan_e), ValueError,
          ["cam_from_world", "view 1"]),
         ("non-rigid pose", lambda: H.aggregate_hints(d, k, scaled), ValueError,

@@ -200,13 +200,79 @@ def _call(estimator, scene, **changes):
         ({"depth_range": (5.0, 1.0)}, ValueError, "depth_range: expected (min, max) with 0 < min < max"),
         ({"depth_range": 3.0}, ValueError, "depth_range: expected (min, max)"),
         ({"sparse_depth": "deep"}, TypeError, "sparse_depth: expected a real"),
+        ({"images": [np.zeros((64, 96, 3), np.uint8)] * 2 + [np.zeros((48, 96, 3), np.uint8)] * 2}, ValueError,
+         "images: the list's elements differ in shape: images[0] is [64, 96, 3], images[2] is [48, 96, 3]"),
+        ({"intrinsics": np.eye(3)[None].repeat(4, 0) * [[[1.0], [-1.0], [1.0]]]}, ValueError,
+         "intrinsics[0]: focal lengths fx = 1, fy = -1; expected fx > 0 and fy > 0"),
+        ({"depth_range": (1e39, 2e39)}, ValueError, "depth_range: expected (min, max) within [1.18e-38, 3.4e+38]"),
+        ({"depth_range": (1e-45, 1e-44)}, ValueError, "depth_range: expected (min, max) within [1.18e-38, 3.4e+38]"),
+        ({"sparse_depth": np.full((64, 96), 1e39)}, ValueError, "sparse_depth: measurements from 1e+39 to 1e+39; float32"),
     ],
-)
+)  # fmt: skip
 def test_bad_input_names_the_argument(scene, changes, error, names) -> None:
     estimator = DepthEstimator.from_baseline("interpolation", guidance="fmvg", device="cpu")
     with pytest.raises(error) as info:
         _call(estimator, scene, **changes)
     assert names in str(info.value)
+
+
+def test_a_negative_focal_length_is_refused_where_no_hint_core_sees_it(scene) -> None:
+    """Hint mode ``g`` with a depth range: the cameras reach the network without the hint core."""
+    from mvg.baselines import build_baseline
+
+    estimator = DepthEstimator(build_baseline("interpolation"), guidance="g", device="cpu")
+    intrinsics = scene.intrinsics.copy()
+    intrinsics[2, 0, 0] *= -1
+    with pytest.raises(ValueError, match=re.escape("intrinsics[2]: focal lengths fx = -")):
+        estimator(scene.images, intrinsics, scene.cam_from_world, scene.depths[0], depth_range=(1.0, 9.0))
+
+
+def test_lists_of_views_and_uint16_images(scene, recommended) -> None:
+    sparse = sample_hints(scene.depths, 0.03, seed=1)
+    reference = recommended(scene.images, scene.intrinsics, scene.cam_from_world, sparse)
+    as_list = recommended(list(scene.images), scene.intrinsics, scene.cam_from_world, sparse)
+    np.testing.assert_array_equal(as_list.depth, reference.depth)
+    wide = recommended(scene.images.astype(np.uint16) * 257, scene.intrinsics, scene.cam_from_world, sparse)
+    np.testing.assert_array_equal(wide.depth, reference.depth)  # 257 x / 65535 == x / 255 in float32
+
+
+@pytest.mark.parametrize("scale", [1e30, 1e-30, 1e20, 1e-20, 1e-8])
+def test_a_scene_far_from_unit_scale_gives_its_depth_scaled(scene, recommended, scale) -> None:
+    """MVS depth follows the scene's scale (depth, hints and translations together): the same
+    scene in units 1e30 times smaller (or larger) has depth 1e30 times larger. In float32 the
+    network overflowed (NaN depth everywhere, or wrong by 2x at 1e-8), so a scene far from unit
+    scale is scaled by a power of two before it runs; at unit scale nothing changes."""
+    from mvg.infer import UNSCALED_FAR_DEPTHS, scene_scale
+
+    sparse = sample_hints(scene.depths, 0.03, seed=1).astype(np.float64)
+    reference = recommended(scene.images, scene.intrinsics, scene.cam_from_world, sparse)
+    assert scene_scale(reference.depth_range) == 1.0 and UNSCALED_FAR_DEPTHS[0] < reference.depth_range[1] < UNSCALED_FAR_DEPTHS[1]
+    poses = scene.cam_from_world.copy()
+    poses[:, :3, 3] *= scale
+    result = recommended(scene.images, scene.intrinsics, poses, sparse * scale)
+    assert result.depth_range == pytest.approx(tuple(v * scale for v in reference.depth_range), rel=1e-6)
+    np.testing.assert_allclose(result.hints, reference.hints * scale, rtol=1e-6)
+    depth = result.depth.astype(np.float64) / scale
+    assert np.isfinite(depth).all()
+    assert np.mean(np.abs(depth - reference.depth) <= 0.01 * reference.depth) > 0.99
+    given = recommended(scene.images, scene.intrinsics, poses, sparse * scale, depth_range=result.depth_range)
+    np.testing.assert_array_equal(given.depth, result.depth)
+
+
+def test_scene_scale_is_a_power_of_two_outside_the_unscaled_range() -> None:
+    from mvg.infer import UNSCALED_FAR_DEPTHS, scene_scale
+
+    assert scene_scale((0.5, UNSCALED_FAR_DEPTHS[1])) == 1.0 and scene_scale((1e-9, UNSCALED_FAR_DEPTHS[0])) == 1.0
+    assert scene_scale((1e29, 3e30)) == 2.0**-101 and scene_scale((1e-31, 3e-30)) == 2.0**98
+    assert scene_scale((1.0, 3e38)) == 2.0**-128
+
+
+def test_a_baseline_without_hints_says_that_it_fills_nothing(scene, caplog) -> None:
+    estimator = DepthEstimator.from_baseline("interpolation", guidance="g", device="cpu")
+    with caplog.at_level("WARNING", logger="mvg.infer"):
+        result = estimator(scene.images, scene.intrinsics, scene.cam_from_world, np.zeros((64, 96)), depth_range=(1.0, 9.0))
+    assert not result.depth.any()
+    assert "no hint reaches the reference view: the interpolation baseline fills nothing (zero depth)" in caplog.text
 
 
 def test_bad_settings_name_the_argument() -> None:
