@@ -351,8 +351,8 @@ def data_config_for_baseline(baseline: str, root: str | Path, **overrides: Any) 
     (:mod:`mvg.baselines`) on ``root``.
 
     There is no checkpoint to inherit the hints from, so ``guidance`` (a hint mode other than
-    ``"none"``: a baseline fills the hints) and ``density`` (unless ``hint_source="sfm"``, whose
-    points are all used) must be given; everything else as
+    ``"none"``: a baseline fills the hints) and ``density`` (``> 0``, unless ``hint_source="sfm"``,
+    whose points are all used) must be given; everything else as
     :func:`data_config_for_checkpoint` without a saved config (``DataConfig`` defaults,
     ``overrides`` with value None ignored).
     """
@@ -370,6 +370,11 @@ def data_config_for_baseline(baseline: str, root: str | Path, **overrides: Any) 
         raise ValueError(
             f"density: the {baseline} baseline needs the hint density (--density, a fraction in [0, 1]); "
             "there is no checkpoint to inherit it from"
+        )
+    if density == 0 and overrides.get("hint_source") != "sfm":
+        raise ValueError(
+            f"density: the {baseline} baseline fills the hints, and at density 0 there are none: every pixel "
+            "would be unknown (zero depth); give a density > 0"
         )
     return data_config_for_checkpoint({}, root, **overrides)
 

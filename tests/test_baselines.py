@@ -215,6 +215,8 @@ def test_reconstruct_with_a_baseline(workspace, tmp_path, name: str) -> None:
         ("density_missing", r"density: the prior baseline needs the hint density \(--density"),
         ("reconstruct_both", r"--ckpt/--baseline: give a checkpoint or a baseline, not both"),
         ("reconstruct_guidance", r"guidance: the prior baseline fills hints"),
+        ("density_zero", r"density: the bilateral baseline fills the hints, and at density 0 there are none: every pixel would be unknown"),
+        ("reconstruct_density_zero", r"density: the interpolation baseline fills the hints, and at density 0 there are none"),
     ],
 )
 def test_bad_baseline_arguments_are_one_clear_line(case, message, workspace, capsys) -> None:
@@ -229,6 +231,8 @@ def test_bad_baseline_arguments_are_one_clear_line(case, message, workspace, cap
         "density_missing": ["eval", "--baseline", "prior", *data, "--guidance", "g"],
         "reconstruct_both": ["reconstruct", "--scene", scene, "--ckpt", ckpt, "--baseline", "prior", "--guidance", "g"],
         "reconstruct_guidance": ["reconstruct", "--scene", scene, "--baseline", "prior", "--density", "0.05"],
+        "density_zero": ["eval", "--baseline", "bilateral", *data, "--guidance", "fmvg", "--density", "0"],
+        "reconstruct_density_zero": ["reconstruct", "--scene", scene, "--baseline", "interpolation", "--guidance", "g", "--density", "0"],
     }[case]
     capsys.readouterr()
     assert main(argv) == 2
