@@ -141,7 +141,10 @@ def colorize_error(pred, gt, max_error: float) -> np.ndarray:
 
 
 def to_rgb8(image) -> np.ndarray:
-    """An image ``[3, H, W]`` or ``[H, W, 3]`` (float in [0, 1] or uint8) as ``[H, W, 3]`` uint8."""
+    """An image ``[3, H, W]`` or ``[H, W, 3]`` (float in [0, 1], uint8, or uint16 read as 0-65535:
+    :func:`mvg.hints._unit_image`) as ``[H, W, 3]`` uint8."""
+    from mvg.hints import _unit_image
+
     arr = _as_numpy(image, "image")
     if arr.ndim == 3 and arr.shape[0] == 3 and arr.shape[-1] != 3:
         arr = np.transpose(arr, (1, 2, 0))
@@ -149,7 +152,7 @@ def to_rgb8(image) -> np.ndarray:
         raise ValueError(f"image: expected [3, H, W] or [H, W, 3], got shape {list(arr.shape)}")
     if arr.dtype == np.uint8:
         return np.ascontiguousarray(arr)
-    return np.rint(np.clip(arr.astype(np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
+    return np.rint(np.clip(_unit_image(arr, "image"), 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
 def _titled(tile: np.ndarray, title: str) -> np.ndarray:

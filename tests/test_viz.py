@@ -120,3 +120,13 @@ def test_save_png_round_trip(tmp_path):
     assert [p.name for p in path.parent.iterdir()] == ["x.png"]  # no temporary left behind
     with pytest.raises(ValueError, match="rgb"):
         save_png(path, rgb.astype(np.float32))
+
+
+def test_to_rgb8_reads_integer_images_by_their_range():
+    """uint16 is 0-65535 (it came out white, clipped as if in [0, 1]); integer types without a
+    known range are refused, as everywhere images enter."""
+    rgb = np.random.default_rng(2).integers(0, 256, (5, 7, 3)).astype(np.uint8)
+    np.testing.assert_array_equal(to_rgb8(rgb.astype(np.uint16) * 257), rgb)
+    np.testing.assert_array_equal(to_rgb8(rgb.astype(np.float32) / 255), rgb)
+    with pytest.raises(TypeError, match=r"image: expected uint8 \(0-255\), uint16 \(0-65535\) or floating-point"):
+        to_rgb8(rgb.astype(np.int32))
