@@ -48,7 +48,7 @@ def _io_error(exc: BaseException) -> BaseException | None:
 
     if isinstance(exc, WriteError):
         return exc
-    file_system = (errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EFBIG, errno.EIO)
+    file_system = (errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EFBIG)  # errors of writes only
     if isinstance(exc, OSError) and exc.errno in file_system:
         return write_error(exc.filename or "output", exc)
     return None
