@@ -88,9 +88,14 @@ class HintBaseline(nn.Module):
         return f"name={self.name!r}"
 
 
+def is_baseline(model: object) -> bool:
+    """Whether ``model`` is a no-network baseline (a :class:`HintBaseline`)."""
+    return isinstance(model, HintBaseline)
+
+
 def build_baseline(name: str) -> HintBaseline:
     """The baseline ``name`` (one of :data:`BASELINES`); a ValueError naming the choices otherwise."""
     return HintBaseline(name)
 
 
-__all__ = ["BASELINES", "HintBaseline", "build_baseline"]
+__all__ = ["BASELINES", "HintBaseline", "build_baseline", "is_baseline"]

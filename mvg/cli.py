@@ -3,12 +3,15 @@
 Everything is built inside :func:`main`; importing this module does nothing. Each
 subcommand lives in :mod:`mvg.commands` as a module with ``add_arguments(parser)`` and
 ``run(args) -> int``, imported when the parser is built; an optional dependency (pycolmap)
-is imported only by the functions that need it.
+is imported only by the functions that need it. Bad input ends in one line on stderr and exit
+status 2; a failure to write an output (a full disk, a read-only file system, ...) in one line
+naming the path and the cause, and exit status 3 (:data:`mvg.errors.EXIT_IO`).
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
 import platform
@@ -18,7 +21,7 @@ from importlib.metadata import PackageNotFoundError, version
 
 import mvg
 from mvg import _core
-from mvg.errors import MvgError
+from mvg.errors import EXIT_IO, MvgError, WriteError, write_error
 
 # name -> (module under mvg.commands, one-line help). A static table, not discovery.
 _SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -38,6 +41,18 @@ log = logging.getLogger("mvg")
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     return (MvgError, ValueError, TypeError, FileNotFoundError, NotADirectoryError, PermissionError)
+
+
+def _io_error(exc: BaseException) -> BaseException | None:
+    """``exc`` as a :class:`mvg.errors.WriteError` when it is a failure to write (mvg's own, or an
+    OSError of the file system that a third-party writer raised: a full disk, a read-only file
+    system, ...), else None."""
+    if isinstance(exc, WriteError):
+        return exc
+    file_system = (errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EFBIG)  # errors of writes only
+    if isinstance(exc, OSError) and exc.errno in file_system:
+        return write_error(exc.filename or "output", exc)
+    return None
 
 
 def _one_line(exc: BaseException) -> str:
@@ -114,11 +129,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         log.error("interrupted")
         return 130
-    except _user_errors() as exc:
-        if args.debug:
+    except Exception as exc:
+        io_error = _io_error(exc)
+        if args.debug or (io_error is None and not isinstance(exc, _user_errors())):
             raise
-        print(f"mvg {args.command}: error: {_one_line(exc)}", file=sys.stderr)
-        return 2
+        print(f"mvg {args.command}: error: {_one_line(io_error or exc)}", file=sys.stderr)
+        return EXIT_IO if io_error is not None else 2
 
 
 if __name__ == "__main__":  # pragma: no cover

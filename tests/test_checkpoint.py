@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
 import textwrap
 import time
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -55,11 +57,32 @@ def test_missing_file(tmp_path):
         load_checkpoint(tmp_path / "nope.pt")
 
 
-@pytest.mark.parametrize("content", [b"", b"garbage" * 100])
-def test_corrupt_file(tmp_path, content):
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"", r"empty file \(0 bytes\)"),
+        (b"garbage" * 100, r"not a torch checkpoint \(a text file beginning 'garbagegarbage"),
+        (bytes(range(256)) * 4, r"not a torch checkpoint \(unknown format, first bytes 00 01 02 03"),
+    ],
+)
+def test_corrupt_file(tmp_path, content, message):
     path = tmp_path / "bad.pt"
     path.write_bytes(content)
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+    with pytest.raises(CheckpointError, match=f"{re.escape(str(path))}: {message}"):
+        load_checkpoint(path)
+
+
+def test_a_bit_flipped_inside_a_tensor_is_refused_naming_the_member(tmp_path):
+    """torch.load reads a zip member whose bytes changed without a word; its CRC does not match."""
+    path = save_checkpoint(tmp_path / "a.pt", _tiny())
+    with zipfile.ZipFile(path) as archive:
+        info = archive.getinfo(next(n for n in archive.namelist() if n.endswith("/data/0")))
+    data = bytearray(path.read_bytes())
+    name_len, extra_len = (int.from_bytes(data[info.header_offset + i : info.header_offset + i + 2], "little") for i in (26, 28))
+    data[info.header_offset + 30 + name_len + extra_len + info.file_size // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    torch.load(path, weights_only=True)  # no complaint from torch
+    with pytest.raises(CheckpointError, match=re.escape(f"{path}: damaged archive: member {info.filename!r} fails its CRC check")):
         load_checkpoint(path)
 
 
@@ -110,10 +133,10 @@ _KILLED_SAVE = textwrap.dedent(
     def dying_save(obj, f, *args, **kwargs):      # write half of the bytes, then die hard
         buf = io.BytesIO()
         real_save(obj, buf, *args, **kwargs)
-        with open(f, "wb") as handle:
-            handle.write(buf.getvalue()[: len(buf.getvalue()) // 2])
-            handle.flush()
-            os.fsync(handle.fileno())
+        handle = open(f, "wb") if isinstance(f, (str, os.PathLike)) else f
+        handle.write(buf.getvalue()[: len(buf.getvalue()) // 2])
+        handle.flush()
+        os.fsync(handle.fileno())
         os.kill(os.getpid(), signal.SIGKILL)
     torch.save = dying_save
     with torch.no_grad():
@@ -134,7 +157,8 @@ def test_kill_during_save_leaves_previous_checkpoint(tmp_path):
     assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
     # the half-written temporary is there, next to an intact previous checkpoint
     leftovers = [p for p in tmp_path.iterdir() if p.name != "last.pt"]
-    assert leftovers and leftovers[0].stat().st_size > 0
+    assert len(leftovers) == 1 and leftovers[0].stat().st_size > 0
+    assert leftovers[0].name.startswith(".last.pt.mvg-tmp-")  # what mvg train removes when it restarts
     ckpt = load_checkpoint(path)
     assert ckpt["step"] == 1
     model, _ = load_model(path)

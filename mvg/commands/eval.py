@@ -27,7 +27,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader, Subset
 
-from mvg.baselines import BASELINES, HintBaseline, build_baseline
+from mvg.baselines import BASELINES, build_baseline, is_baseline
 from mvg.checkpoint import load_model
 from mvg.config import parse_assignment
 from mvg.data.datasets import build_dataset
@@ -132,11 +132,6 @@ def load_predictor(args: argparse.Namespace, device, *, default_ckpt: Path | Non
     if path is None:
         raise ValueError("--ckpt: expected a checkpoint written by mvg train (or --baseline NAME for a no-network baseline)")
     return load_model(path, device)
-
-
-def is_baseline(model) -> bool:
-    """Whether ``model`` is a no-network baseline of :mod:`mvg.baselines`."""
-    return isinstance(model, HintBaseline)
 
 
 def describe(model, data) -> str:

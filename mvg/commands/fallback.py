@@ -19,6 +19,7 @@ from pathlib import Path
 
 from mvg.checkpoint import save_checkpoint
 from mvg.compose import fallback_from_checkpoints, fallback_run_config
+from mvg.fsutil import refuse_overwriting
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Write the combined checkpoint; print where it is."""
+    refuse_overwriting(args.out, {"--guided": args.guided, "--unguided": args.unguided})
     model, guided = fallback_from_checkpoints(args.guided, args.unguided)
     extra = {"fallback_of": {"guided": str(args.guided), "unguided": str(args.unguided)}}
     config = fallback_run_config(guided.get("config"), model, args.out.with_suffix(""))
