@@ -11,30 +11,41 @@ sum of every output instead.)"""
 from __future__ import annotations
 
 import traceback
+from pathlib import Path
 from typing import Any
 
 import pytest
 import torch
 
+import mvg
 from mvg.evaluate import to_device
 from test_models_variance import build, make_batch
 
 META = torch.device("meta")
 NETWORKS = ("mvsnet", "cas_mvsnet", "ucsnet", "d2hc_rmvsnet", "patchmatchnet", "guidenet")
+#: The package's folder, wherever it is installed (a checkout's own folder may be called mvg too).
+PACKAGE = Path(mvg.__file__).resolve().parent
+
+
+def package_file(filename: str) -> str | None:
+    """``filename`` relative to the package folder, ``models/x.py``; None when it is not the package's."""
+    path = Path(filename).resolve()
+    return path.relative_to(PACKAGE).as_posix() if path.is_relative_to(PACKAGE) else None
 
 
 @pytest.fixture
 def value_reads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
-    """``bool()`` of a meta tensor answers False; the ``file:function`` of each such read is listed."""
+    """``bool()`` of a meta tensor answers False; the ``file:function`` of each such read is listed
+    (the innermost frame of the package's own code, a path relative to the package folder)."""
     reads: list[str] = []
     plain = torch.Tensor.__bool__
 
     def read(self: torch.Tensor) -> bool:
         if self.device.type != "meta":
             return plain(self)
-        paths = [(f.filename.replace("\\", "/"), f.name) for f in traceback.extract_stack()]
-        path, function = [(p, n) for p, n in paths if "/mvg/" in p][-1]
-        reads.append(f"{path.split('/mvg/')[-1]}:{function}")
+        frames = [(package_file(f.filename), f.name) for f in traceback.extract_stack()]
+        path, function = [(p, n) for p, n in frames if p is not None][-1]
+        reads.append(f"{path}:{function}")
         return False
 
     monkeypatch.setattr(torch.Tensor, "__bool__", read)
