@@ -281,13 +281,15 @@ def predict(
             }
 
 
-def save_prediction(save_dir: Path, scene: str, view_id: int, depth: torch.Tensor, confidence: torch.Tensor) -> None:
-    """Write ``save_dir/scene/{depth_est,confidence}/{view_id:08d}.pfm`` (atomic)."""
+def save_prediction(save_dir: Path, scene: str, view: int | str, depth: torch.Tensor, confidence: torch.Tensor) -> None:
+    """Write ``save_dir/scene/{depth_est,confidence}/NAME.pfm`` (atomic); ``NAME`` is ``view``, a
+    frame's name, or a view id as ``{view:08d}``."""
     from mvg.data.io import write_pfm
 
     root = Path(save_dir) / scene
-    write_pfm(root / "depth_est" / f"{view_id:08d}.pfm", depth.numpy().astype(np.float32))
-    write_pfm(root / "confidence" / f"{view_id:08d}.pfm", confidence.numpy().astype(np.float32))
+    name = view if isinstance(view, str) else f"{view:08d}"
+    write_pfm(root / "depth_est" / f"{name}.pfm", depth.numpy().astype(np.float32))
+    write_pfm(root / "confidence" / f"{name}.pfm", confidence.numpy().astype(np.float32))
 
 
 def evaluate(

@@ -162,7 +162,8 @@ def resolve_device(name: str, dist: DistEnv = DistEnv()) -> torch.device:
     device = torch.device(name)
     if device.type == "cuda":
         if not torch.cuda.is_available():
-            raise ValueError(f"device: {name!r} requested but CUDA is not available (use --device cpu)")
+            why = "this torch build has no CUDA support" if torch.version.cuda is None else "torch finds no CUDA device"
+            raise ValueError(f"device: {name!r} requested but CUDA is not available here ({why}); use 'cpu' or 'auto'")
         if dist.distributed:
             device = torch.device("cuda", dist.local_rank)
         elif device.index is None:

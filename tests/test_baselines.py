@@ -217,9 +217,10 @@ def test_reconstruct_with_a_baseline(workspace, tmp_path, name: str) -> None:
         ("reconstruct_guidance", r"guidance: the prior baseline fills hints"),
     ],
 )
-def test_bad_baseline_arguments_are_one_clear_line(case, message, workspace, capsys) -> None:
+def test_bad_baseline_arguments_are_one_clear_line(case, message, workspace, tmp_path, capsys) -> None:
     scene, ckpt = str(workspace["scene"]), str(workspace["ckpt"])
     data = ["--data", scene, "--device", "cpu"]
+    out = str(tmp_path / "rec")
     argv = {
         "both": ["eval", "--ckpt", ckpt, "--baseline", "interpolation", *data, "--guidance", "fmvg", "--density", "0.05"],
         "neither": ["eval", *data],
@@ -227,8 +228,8 @@ def test_bad_baseline_arguments_are_one_clear_line(case, message, workspace, cap
         "guidance_none": ["eval", "--baseline", "interpolation", *data, "--guidance", "none", "--density", "0.05"],
         "guidance_missing": ["eval", "--baseline", "interpolation", *data, "--density", "0.05"],
         "density_missing": ["eval", "--baseline", "prior", *data, "--guidance", "g"],
-        "reconstruct_both": ["reconstruct", "--scene", scene, "--ckpt", ckpt, "--baseline", "prior", "--guidance", "g"],
-        "reconstruct_guidance": ["reconstruct", "--scene", scene, "--baseline", "prior", "--density", "0.05"],
+        "reconstruct_both": ["reconstruct", "--scene", scene, "--ckpt", ckpt, "--baseline", "prior", "--guidance", "g", "--out", out],
+        "reconstruct_guidance": ["reconstruct", "--scene", scene, "--baseline", "prior", "--density", "0.05", "--out", out],
     }[case]
     capsys.readouterr()
     assert main(argv) == 2

@@ -187,7 +187,7 @@ def test_reconstruct_an_rgbd_sequence(tmp_path):
     for sample in dataset.samples:
         assert pairs[sample.ref][:2] == list(sample.sources) and sample.ref not in pairs[sample.ref]
         stored = io.read_depth_png(seq / "depth" / f"{sample.ref:05d}.png", 1000.0)
-        estimate = io.read_pfm(out / "depth_est" / f"{sample.ref:08d}.pfm")
+        estimate = io.read_pfm(out / "depth_est" / f"{sample.ref:05d}.pfm")  # named after the frame
         np.testing.assert_allclose(estimate[stored > 0], stored[stored > 0], rtol=1e-6)
     result = json.loads(metrics.read_text())
     assert result["views"] == 6 and result["depth"]["err_rel_0.01"] == 0.0
@@ -234,10 +234,17 @@ def test_demo_with_packaged_checkpoints(workspace, tmp_path, monkeypatch, capsys
     assert main([*args, "--min-confidence", "0", "--min-views", "1", "--device", "cpu"]) == 0
     printed = capsys.readouterr().out
     assert "unguided" in printed and "guided" in printed and "accuracy" in printed
+    # the tables' columns name their checkpoints and hints; an unguided network has none
+    assert printed.startswith(
+        "unguided: demo-none.pt: mvsnet (unguided), hints none\n"
+        "guided:   demo-fmvg.pt: mvsnet (guided), hints fmvg at density 0.05\n"
+    )
+    assert "hints none at density" not in printed
     for name in ("guided.ply", "unguided.ply", "metrics.json", "scene/pair.txt"):
         assert (out / name).is_file(), name
-    assert len(list((out / "panels").glob("*.png"))) == VIEWS
+    assert sorted(p.name for p in (out / "panels").glob("*.png")) == [f"{v:08d}.png" for v in range(VIEWS)]
     result = json.loads((out / "metrics.json").read_text())
+    assert result["checkpoints"] == {"unguided": str(ckpts / "demo-none.pt"), "guided": str(ckpts / "demo-fmvg.pt")}
     assert set(result["depth"]) == {"guided", "unguided"}
     assert SPEC_KEYS <= set(result["depth"]["guided"])
     assert result["depth"]["guided"]["images"] == VIEWS
@@ -274,6 +281,7 @@ def _one_view_scene(root: Path) -> Path:
         ("bad_threshold", "min_confidence"),
         ("no_packaged_ckpt", r"demo-none\.pt: packaged checkpoint not found"),
         ("rgbd_without_poses", "poses: the rgbd layout needs"),
+        ("bad_frames", r"frames: no frame named '9' \(the 3 frames are 00000000 \.\.\. 00000002\)"),
     ],
 )
 def test_bad_input_is_one_clear_line(case, message, workspace, tmp_path, monkeypatch, capsys):
@@ -286,10 +294,11 @@ def test_bad_input_is_one_clear_line(case, message, workspace, tmp_path, monkeyp
         "other_model": _train_args(workspace["scene"], tmp_path / "o", config, "--model", "cas_mvsnet", "--init", ckpt),
         "density": _train_args(workspace["scene"], tmp_path / "d", config, "--density", "1.5"),
         "unknown_model": _train_args(workspace["scene"], tmp_path / "u", config, "--model", "resnet", "--iters", "1"),
-        "one_view": ["reconstruct", "--scene", str(_one_view_scene(tmp_path)), "--ckpt", ckpt],
+        "one_view": ["reconstruct", "--scene", str(_one_view_scene(tmp_path)), "--ckpt", ckpt, "--out", str(tmp_path / "r")],
         "missing_data": ["eval", "--ckpt", ckpt, "--data", str(tmp_path / "nothing")],
         "missing_config": ["train", "--config", str(tmp_path / "no.yaml"), "--data", scene],
-        "bad_threshold": ["reconstruct", "--scene", scene, "--ckpt", ckpt, "--min-confidence", "2"],
+        "bad_threshold": ["reconstruct", "--scene", scene, "--ckpt", ckpt, "--min-confidence", "2", "--out", str(tmp_path / "r")],
+        "bad_frames": ["eval", "--ckpt", ckpt, "--data", scene, "--frames", "2:9"],
         "no_packaged_ckpt": ["demo", "--out", str(tmp_path / "demo")],
         "rgbd_without_poses": ["eval", "--ckpt", ckpt, "--data", scene, "--layout", "rgbd"],
     }[case]
@@ -300,6 +309,17 @@ def test_bad_input_is_one_clear_line(case, message, workspace, tmp_path, monkeyp
     assert len(lines) == 1, lines
     assert lines[0].startswith(f"mvg {argv[0]}: error: ")
     assert re.search(message, lines[0]), lines[0]
+
+
+def test_reconstruct_needs_an_output_folder(workspace, capsys):
+    """No default output folder: the scene's folder may be shared or read-only data."""
+    scene = workspace["scene"]
+    before = sorted(p.name for p in scene.iterdir())
+    with pytest.raises(SystemExit) as info:
+        main(["reconstruct", "--scene", str(scene), "--ckpt", str(workspace["ckpt"])])
+    assert info.value.code == 2
+    assert capsys.readouterr().err.splitlines()[-1] == "mvg reconstruct: error: the following arguments are required: --out"
+    assert sorted(p.name for p in scene.iterdir()) == before
 
 
 def test_version_names_mvg_its_core_and_the_installed_dependencies(capsys):

@@ -224,6 +224,14 @@ def test_bad_settings_name_the_argument() -> None:
         DepthEstimator.from_baseline("median", device="cpu")
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_cuda_without_cuda_says_so_in_the_api_s_words() -> None:
+    """The message names the argument and its values, not a command-line flag."""
+    with pytest.raises(ValueError, match=r"^device: 'cuda' requested but CUDA is not available here \(") as info:
+        DepthEstimator.from_checkpoint(device="cuda")
+    assert "--" not in str(info.value) and "use 'cpu' or 'auto'" in str(info.value)
+
+
 def test_reconstruct_equals_mvg_reconstruct_on_the_same_scene(tmp_path: Path) -> None:
     """Exact hints (every pixel of the reference's depth, interpolated: the depth itself) through
     both paths: the same depth maps and the same fused cloud as the ``mvg reconstruct`` command,

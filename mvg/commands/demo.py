@@ -12,8 +12,11 @@
    ``checkpoints/recommended.pt``: guided by filtered multi-view hints), or
    ``--unguided``/``--guided``, on every view with the same hints;
 3. fuses each network's depth maps into ``OUT/unguided.ply`` and ``OUT/guided.ply``;
-4. writes ``OUT/panels/*.png`` (image, hints, GT, both depths and their errors) and
-   ``OUT/metrics.json``, and prints the depth and point-cloud metrics side by side.
+4. writes ``OUT/panels/NAME.png`` per view (a row each for the ground truth with the hints,
+   the unguided and the guided depth, each beside the reference image, with their relative
+   errors; colour bars in metres, or scene units for ``--scene``, and in relative error) and
+   ``OUT/metrics.json``, and prints the depth and point-cloud metrics side by side, under the
+   checkpoints they come from.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from mvg.commands.eval import add_data_arguments, data_config
+from mvg.commands.eval import add_data_arguments, data_config, describe
 from mvg.commands.reconstruct import (
     DEMO_CHECKPOINTS,
     ScenePrediction,
@@ -60,9 +63,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_fusion_arguments(parser)
 
 
-def _print_results(depth: dict[str, dict[str, float]] | None, cloud: dict[str, dict[str, float]] | None) -> None:
+def _print_results(
+    depth: dict[str, dict[str, float]] | None, cloud: dict[str, dict[str, float]] | None, sources: dict[str, str]
+) -> None:
+    """The tables; ``sources``: column label -> what it is (checkpoint, network, hints)."""
     from mvg.evaluate import format_comparison
 
+    width = max(len(label) for label in sources)
+    for label, source in sources.items():
+        print(f"{label + ':':<{width + 1}} {source}")
+    print()
     if depth is not None:
         print("depth metrics over all valid-GT pixels (abs thresholds in scene units)")
         print(format_comparison(depth))
@@ -111,16 +121,18 @@ def _all_metrics(predictions: dict[str, ScenePrediction], clouds: dict[str, Any]
     return {"depth": depth, "cloud": cloud}
 
 
-def _write_panels(guided: ScenePrediction, unguided: ScenePrediction, folder: Path) -> None:
-    from mvg.viz import comparison_panel, save_png
+def _write_panels(predictions: dict[str, ScenePrediction], labels: dict[str, str], folder: Path, unit: str) -> None:
+    """``folder/NAME.png`` per view: a row per prediction (labelled ``labels[key]``) under the
+    ground truth and the guided run's hints."""
+    from mvg.viz import depth_panel, save_png
 
+    guided = predictions["guided"]
     for view_id, view in guided.views.items():
         lo, hi = guided.depth_range[view_id]
+        depths = {labels[key]: p.views[view_id].depth for key, p in predictions.items()}
         hints = guided.hints[view_id] if guided.hints[view_id] is not None else np.zeros_like(view.depth)
-        panel = comparison_panel(
-            view.image, hints, unguided.views[view_id].depth, view.depth, depth_min=lo, depth_max=hi, gt=guided.gt[view_id]
-        )
-        save_png(folder / f"{view_id:08d}.png", panel)
+        panel = depth_panel(view.image, depths, depth_min=lo, depth_max=hi, gt=guided.gt[view_id], hints=hints, unit=unit)
+        save_png(folder / f"{guided.names[view_id]}.png", panel)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -143,16 +155,25 @@ def run(args: argparse.Namespace) -> int:
     base = getattr(base, "guided_net", base)  # a fallback: its guided network
     if not guided_model.guided or models["none"][0].guided or models["none"][0].name != base.name:
         log.warning("the demo checkpoints are not an unguided/guided pair of one network")
-    dataset = build_dataset(data_config(args, guided_ckpt, scene_dir))  # the same hints for both
+    data = data_config(args, guided_ckpt, scene_dir)
+    dataset = build_dataset(data)  # the same hints for both
     labels = {"none": "unguided", "fmvg": "guided"}
-    predictions = {labels[n]: predict_scene(m, dataset, device=device, workers=args.workers) for n, (m, _) in models.items()}
-    clouds = {label: fuse_depth_maps(p.views, pairs, fusion) for label, p in predictions.items()}
-    for label, cloud in clouds.items():
-        write_ply(out / f"{label}.ply", cloud.points, cloud.colors)
-    _write_panels(predictions["guided"], predictions["unguided"], out / "panels")
+    sources = {labels[n]: f"{ckpts[n].name}: {describe(m, data)}" for n, (m, _) in models.items()}
+    predictions = {}
+    for name, (model, _) in models.items():
+        label = labels[name]
+        log.info("running %s (%s) on %d views", label, sources[label], len(dataset))
+        predictions[label] = predict_scene(model, dataset, device=device, workers=args.workers, desc=f"{label} ({model.name})")
+    clouds = {}
+    for label, prediction in predictions.items():
+        log.info("fusing the %s depth maps into %s", label, out / f"{label}.ply")
+        clouds[label] = fuse_depth_maps(prediction.views, pairs, fusion)
+        write_ply(out / f"{label}.ply", clouds[label].points, clouds[label].colors)
+    unit = "scene units" if args.scene is not None else "m"  # generated scenes are metric
+    _write_panels(predictions, {label: f"{label}: {source}" for label, source in sources.items()}, out / "panels", unit)
     metrics = _all_metrics(predictions, clouds)
-    result = {"scene": str(scene_dir), **metrics}
+    result = {"scene": str(scene_dir), "checkpoints": {labels[n]: str(path) for n, path in ckpts.items()}, **metrics}
     atomic_write_text(out / "metrics.json", json.dumps(finite_json(result), indent=2, allow_nan=False) + "\n")
-    _print_results(metrics["depth"], metrics["cloud"])
+    _print_results(metrics["depth"], metrics["cloud"], sources)
     print(f"\nwrote {out / 'guided.ply'}, {out / 'unguided.ply'}, {out / 'panels'}/, {out / 'metrics.json'}")
     return 0

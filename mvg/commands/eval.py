@@ -4,7 +4,7 @@
 
     mvg eval --ckpt run/last.pt --data DIR [--layout mvsnet|rgbd --poses cam_from_world|world_from_cam
              --depth-scale 1000 --guidance fmvg --density 0.03 --seed 0 --views 3 --split test
-             --limit N --json metrics.json --save preds/]
+             --frames 00087: --limit N --json metrics.json --save preds/]
     mvg eval --baseline interpolation|prior|bilateral --guidance fmvg --density 0.03 --data DIR [same options]
 
 Hint mode, density, views and seed default to the values the checkpoint was trained with. A
@@ -13,6 +13,10 @@ them from: ``--guidance`` (not ``none``) and ``--density`` are required, views a
 to 3 and 0. The metrics (see :mod:`mvg.evaluate`) are printed as a table over all valid-GT pixels
 and over the non-hint ones; ``--json`` writes them with the names ``err_abs_1`` ... ``mae``, the
 same with ``_nonhint``, and ``images`` (the same keys for a checkpoint and a baseline).
+
+``--frames`` evaluates the frames it names only (:mod:`mvg.data.frames`: names, ``FIRST:LAST``
+ranges, ``@FILE``), the others being absent (neither references nor sources), so a part of a
+sequence is evaluated as if it were a folder of its own; ``--limit N`` then keeps the first N samples.
 """
 
 from __future__ import annotations
@@ -35,6 +39,11 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--hints", choices=("gt", "sfm"), default=None, help="hint source: sample the GT depth, or the scene's SfM points (hints/)")
     group.add_argument("--seed", type=int, help="seed of the hint sampling (default: as trained)")
     group.add_argument("--views", type=int, help="views per sample, reference + sources (default: as trained)")
+    group.add_argument(
+        "--frames", default=None, metavar="SELECTION",
+        help="use only these frames, the others being absent: names (an RGB-D sequence's image stems, an MVSNet "
+        "scene's view ids), FIRST:LAST ranges (both included; an end may be left out) or @FILE, joined by commas",
+    )  # fmt: skip
     group.add_argument("--data-option", action="append", default=[], metavar="KEY=VALUE", help="extra dataset argument")
     group.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     group.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
@@ -83,6 +92,8 @@ def _data_overrides(args: argparse.Namespace, **extra) -> dict:
     from mvg.config import parse_assignment
 
     options = dict(parse_assignment(text) for text in args.data_option)
+    if getattr(args, "frames", None) is not None:
+        options["frames"] = args.frames
     return {
         "guidance": args.guidance,
         "density": args.density,
@@ -141,9 +152,25 @@ def is_baseline(model) -> bool:
 
 
 def describe(model, data) -> str:
-    """The title of a results table: the network (or baseline) and its hints."""
+    """The title of a results table: the network (or baseline) and its hints (``hints none`` for an
+    unguided network, whatever hints the data would have)."""
     kind = "baseline, no network" if is_baseline(model) else ("guided" if model.guided else "unguided")
+    if not model.guided or not data.guided:
+        return f"{model.name} ({kind}), hints none"
+    if data.hint_source == "sfm":
+        return f"{model.name} ({kind}), hints {data.guidance} from SfM points"
     return f"{model.name} ({kind}), hints {data.guidance} at density {data.density:g}"
+
+
+def limited(dataset, limit: int | None):
+    """``dataset``, or its first ``limit`` samples (``--limit``)."""
+    if limit is None:
+        return dataset
+    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+        raise ValueError(f"limit: expected >= 1 samples, got {limit}")
+    from torch.utils.data import Subset
+
+    return Subset(dataset, range(min(limit, len(dataset))))
 
 
 def make_loader(dataset, *, batch_size: int = 1, workers: int = 0):
@@ -173,14 +200,7 @@ def run(args: argparse.Namespace) -> int:
     dataset = build_dataset(data, split="test")  # test.txt of a dataset root, unless --split
     if len(dataset) == 0:
         raise ValueError(f"data: {args.data} has no samples to evaluate")
-    samples: Any = dataset
-    if args.limit is not None:
-        if args.limit < 1:
-            raise ValueError(f"limit: expected >= 1 samples, got {args.limit}")
-        from torch.utils.data import Subset
-
-        samples = Subset(dataset, range(min(args.limit, len(dataset))))
-    loader = make_loader(samples, batch_size=args.batch_size, workers=args.workers)
+    loader = make_loader(limited(dataset, args.limit), batch_size=args.batch_size, workers=args.workers)
     metrics = evaluate(model, loader, device=device, amp=device.type == "cuda", save_dir=args.save)
     print(format_table(metrics, title=describe(model, data)))
     if args.json is not None:

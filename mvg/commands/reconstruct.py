@@ -2,17 +2,22 @@
 
 ::
 
-    mvg reconstruct --scene SCENE [--ckpt CKPT --guidance fmvg --density 0.03 --out DIR
+    mvg reconstruct --scene SCENE --out DIR [--ckpt CKPT --guidance fmvg --density 0.03 --frames 3:7 --limit N
                     --min-views 3 --min-confidence 0.8 --max-reproj-error 1 --max-rel-depth-error 0.01]
-    mvg reconstruct --scene SCENE --baseline interpolation|prior|bilateral --guidance fmvg --density 0.03 [...]
-    mvg reconstruct --scene SEQUENCE --layout rgbd --poses world_from_cam [--depth-scale 1000] [...]
+    mvg reconstruct --scene SCENE --out DIR --baseline interpolation|prior|bilateral --guidance fmvg --density 0.03 [...]
+    mvg reconstruct --scene SEQUENCE --out DIR --layout rgbd --poses world_from_cam [--depth-scale 1000] [...]
 
 Without ``--ckpt`` the guided demo network shipped with mvg (``mvg/checkpoints/demo-fmvg.pt``)
 is used; ``--baseline NAME`` uses a no-network baseline of :mod:`mvg.baselines` instead (the
 hints filled; ``--guidance`` and ``--density`` required, confidence 1, so ``--min-confidence``
-keeps every pixel and the fusion filters by geometric consistency alone). Writes
-``OUT/fused.ply``, ``OUT/depth_est/*.pfm``, ``OUT/confidence/*.pfm`` and ``OUT/pictures/*.png``
-(depth in the turbo colormap). The fusion thresholds default to PatchmatchNet's (used by the paper).
+keeps every pixel and the fusion filters by geometric consistency alone). ``--out`` is required
+(nothing is written into the scene's folder, which may be shared or read-only). Writes
+``OUT/fused.ply``, and per reference frame, named after it (an MVSNet scene's view id
+``00000003``, an RGB-D sequence's image stem): ``OUT/depth_est/NAME.pfm``,
+``OUT/confidence/NAME.pfm`` and ``OUT/pictures/NAME.png`` (the reference image beside the depth,
+the hints and, where the scene has ground truth, its relative error; colour bars in scene units
+and in relative error). ``--frames`` and ``--limit`` choose the frames, as for ``mvg eval``. The
+fusion thresholds default to PatchmatchNet's (used by the paper).
 
 A scene is an MVSNet folder (``images/``, ``cams/``, ``pair.txt``), or with ``--layout rgbd`` an
 RGB-D sequence (:class:`mvg.data.RGBDSequenceDataset`: frames, depth maps, poses; the hints are
@@ -33,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from mvg.commands.eval import add_baseline_argument, add_data_arguments, add_layout_arguments, layout_overrides
-from mvg.commands.eval import load_predictor, make_loader, predictor_data_config
+from mvg.commands.eval import add_baseline_argument, add_data_arguments, add_layout_arguments, describe, layout_overrides
+from mvg.commands.eval import limited, load_predictor, make_loader, predictor_data_config
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +99,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_layout_arguments(parser)
     parser.add_argument("--ckpt", type=Path, default=None, help="checkpoint (default: the packaged guided demo network)")
     add_baseline_argument(parser, "instead of a checkpoint")
-    parser.add_argument("--out", type=Path, default=None, help="output folder (default: SCENE/mvg)")
+    parser.add_argument(
+        "--out", type=Path, required=True,
+        help="output folder (required: nothing is written into the scene's folder, which may be shared or read-only)",
+    )  # fmt: skip
+    parser.add_argument("--limit", type=int, default=None, metavar="N", help="reconstruct only the first N reference frames")
     parser.add_argument(
         "--json", type=Path, default=None, metavar="FILE",
         help="write depth metrics and point-cloud accuracy/completeness against the scene's GT depth",
@@ -105,9 +114,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @dataclass
 class ScenePrediction:
-    """Per reference view: the :class:`mvg.fusion.ViewDepth` and what the pictures need."""
+    """Per reference view: the :class:`mvg.fusion.ViewDepth` and what the pictures need
+    (``names``: the frame names that output files are named after)."""
 
     views: dict[int, Any] = field(default_factory=dict)
+    names: dict[int, str] = field(default_factory=dict)
     hints: dict[int, Any] = field(default_factory=dict)
     gt: dict[int, Any] = field(default_factory=dict)
     depth_range: dict[int, tuple[float, float]] = field(default_factory=dict)
@@ -152,16 +163,21 @@ def fusion_pairs(dataset: Any) -> dict[int, list[int]]:
     return pairs
 
 
-def predict_scene(model: Any, dataset: Any, *, device: Any, workers: int = 0) -> ScenePrediction:
-    """Run ``model`` on every sample (reference view) of a one-scene ``dataset``."""
+def predict_scene(
+    model: Any, dataset: Any, *, device: Any, workers: int = 0, limit: int | None = None, desc: str | None = None
+) -> ScenePrediction:
+    """Run ``model`` on every sample (reference view) of a one-scene ``dataset`` (its first
+    ``limit``); ``desc`` labels the progress (default: the model's name)."""
     from mvg.evaluate import predict
     from mvg.fusion import views_from_batch
 
     out = ScenePrediction()
-    loader = make_loader(dataset, batch_size=1, workers=workers)
-    for batch, outputs in predict(model, loader, device=device, amp=getattr(device, "type", "") == "cuda", desc=model.name):
+    loader = make_loader(limited(dataset, limit), batch_size=1, workers=workers)
+    amp = getattr(device, "type", "") == "cuda"
+    for batch, outputs in predict(model, loader, device=device, amp=amp, desc=desc or model.name):
         for b, (view_id, view) in enumerate(views_from_batch(batch, outputs)):
             out.views[view_id] = view
+            out.names[view_id] = dataset.frame_name(view_id)
             out.hints[view_id] = batch["hints"][b, 0].numpy() if "hints" in batch else None
             mask = batch["mask"][b].bool()
             out.gt[view_id] = (batch["depth"][b] * mask).numpy() if bool(mask.any()) else None
@@ -170,19 +186,23 @@ def predict_scene(model: Any, dataset: Any, *, device: Any, workers: int = 0) ->
     return out
 
 
-def save_predictions(prediction: ScenePrediction, out: Path) -> None:
-    """``out/depth_est``, ``out/confidence`` (PFM) and ``out/pictures`` (turbo PNG) per view."""
+def save_predictions(prediction: ScenePrediction, out: Path, label: str) -> None:
+    """``out/depth_est``, ``out/confidence`` (PFM) and ``out/pictures`` (PNG: the reference image,
+    hints, depth and, with ground truth, its error; the depth row labelled ``label``) per view,
+    each named after its frame."""
     import torch
 
     from mvg.evaluate import save_prediction
-    from mvg.viz import colorize_depth, save_png
+    from mvg.viz import depth_panel, save_png
 
     for view_id, view in prediction.views.items():
+        name = prediction.names[view_id]
         depth = torch.from_numpy(view.depth)
         conf = torch.from_numpy(view.confidence) if view.confidence is not None else torch.ones_like(depth)
-        save_prediction(out.parent, out.name, view_id, depth, conf)
+        save_prediction(out.parent, out.name, name, depth, conf)
         lo, hi = prediction.depth_range[view_id]
-        save_png(out / "pictures" / f"{view_id:08d}.png", colorize_depth(view.depth, lo, hi))
+        picture = depth_panel(view.image, {label: view.depth}, depth_min=lo, depth_max=hi, gt=prediction.gt[view_id], hints=prediction.hints[view_id])
+        save_png(out / "pictures" / f"{name}.png", picture)
 
 
 def gt_cloud(prediction: ScenePrediction) -> np.ndarray | None:
@@ -250,16 +270,17 @@ def run(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     default = None if args.ckpt is not None or args.baseline is not None else packaged_checkpoint(DEMO_CHECKPOINTS["fmvg"])
     model, checkpoint = load_predictor(args, device, default_ckpt=default)
+    source = args.ckpt or default
     if not rgbd:
         choose_hint_source(args, args.scene)
     data = predictor_data_config(args, model, checkpoint, args.scene, **layout_overrides(args))
     dataset = build_dataset(data)
     if pairs is None:
         pairs = fusion_pairs(dataset)
-    out = args.out if args.out is not None else args.scene / "mvg"
-    prediction = predict_scene(model, dataset, device=device, workers=args.workers)
-    save_predictions(prediction, out)
-    cloud = fuse_depth_maps(prediction.views, pairs, fusion)
+    out = args.out
+    prediction = predict_scene(model, dataset, device=device, workers=args.workers, limit=args.limit)
+    save_predictions(prediction, out, describe(model, data) if source is None else f"{source.name}: {describe(model, data)}")
+    cloud = fuse_depth_maps(prediction.views, {ref: pairs[ref] for ref in prediction.views if ref in pairs}, fusion)
     write_ply(out / "fused.ply", cloud.points, cloud.colors)
     print(f"{out / 'fused.ply'}: {len(cloud)} points from {len(prediction.views)} views")
     if args.json is not None:

@@ -41,6 +41,7 @@ _FLAG_KEYS: dict[str, str] = {
     "depth_scale": "data.depth_scale",
     "data_seed": "data.seed",
     "hint_source": "data.hint_source",
+    "frames": "data.options.frames",
     "iters": "train.iters",
     "lr": "train.lr",
     "weight_decay": "train.weight_decay",
@@ -78,6 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     data.add_argument("--depth-scale", type=float, help="rgbd layout: depth PNG units per scene unit")
     data.add_argument("--data-seed", type=int, help="seed of the hint sampling")
     data.add_argument("--hint-source", help="gt (sample the GT depth, default) or sfm (the scenes' hints/ SfM points)")
+    data.add_argument(
+        "--frames", metavar="SELECTION",
+        help="train on these frames only, the others being absent (as for mvg eval: names, FIRST:LAST ranges, @FILE)",
+    )  # fmt: skip
     train = parser.add_argument_group("optimisation")
     train.add_argument("--iters", type=int, help="total optimisation steps")
     train.add_argument("--lr", type=float, help="Adam learning rate")

@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +29,7 @@ from mvg.data.sample import (
     HINT_AUGMENT_STREAM, JITTER_STREAM, NUM_DEPTHS, RANGE_MARGIN, RANGE_PERCENTILES, SOURCE_SAMPLING_STREAM, HintAugment,
     HintOptions, RawView, build_sample, depth_range_from,
 )  # fmt: skip
+from mvg.data.frames import select_frames
 from mvg.data.scenes import DTUTrainScan, MVSNetScene, discover, load_dtu_train
 from mvg.errors import DataError
 
@@ -185,6 +186,9 @@ class MVSDataset(_ViewDataset):
         num_views: views per sample (reference + sources).
         split: "train", "val", "test" or None (every scene found).
         scenes: explicit scene names (overrides ``split``'s list).
+        frames: optional view selection by view id (:mod:`mvg.data.frames`, e.g. ``"3:7"``), in
+            every scene: the other views are absent (neither references nor sources; a pair.txt
+            line keeps its selected sources).
         layout: "auto", "scene", "scenes" or "dtu_train".
         benchmark: "blendedmvg" (487/8/7 scenes) or "blendedmvs" (98/8/7) for BlendedMVS roots.
         dtu_lights: DTU training layout: light indices, one sample each.
@@ -217,6 +221,7 @@ class MVSDataset(_ViewDataset):
         num_views: int = 5,
         split: str | None = None,
         scenes: Sequence[str] | None = None,
+        frames: str | Sequence[str] | None = None,
         layout: str = "auto",
         benchmark: str = "blendedmvg",
         dtu_lights: Sequence[int] = tuple(range(7)),
@@ -267,6 +272,7 @@ class MVSDataset(_ViewDataset):
                 raise DataError(self.root / missing[0], f"scene folder of split {split!r} is missing ({len(missing)} of {len(info.names)} listed scenes missing)")
             self.scenes = [MVSNetScene(self.root / n, n, depth_root=dtu_depth_root) for n in info.names]
         self._check_guidance()
+        self.frames = frames
         self.samples = self._collect_samples()
         if not self.samples:
             raise DataError(self.root, f"no samples: no reference view has {self.num_views - 1} source views and a valid depth range")
@@ -286,9 +292,10 @@ class MVSDataset(_ViewDataset):
         samples: list[SampleRef] = []
         needed_sources = self.num_views - 1
         for k, scene in enumerate(self.scenes):
-            entries = [p for p in scene.pairs if len(p.sources) >= needed_sources]
-            if len(entries) < len(scene.pairs):
-                log.debug("%s: %d reference views have fewer than %d sources", scene.name, len(scene.pairs) - len(entries), needed_sources)
+            pairs = scene.pairs if self.frames is None else selected_pairs(scene.pairs, self.frames)
+            entries = [p for p in pairs if len(p.sources) >= needed_sources]
+            if len(entries) < len(pairs):
+                log.debug("%s: %d reference views have fewer than %d sources", scene.name, len(pairs) - len(entries), needed_sources)
             pool = self.source_pool if self.source_sampling == "random" else needed_sources
             used = {vid for p in entries for vid in (p.ref, *p.sources[: max(pool, needed_sources)])}
             if isinstance(scene, DTUTrainScan):
@@ -306,6 +313,11 @@ class MVSDataset(_ViewDataset):
                     samples.append(SampleRef(k, pair.ref, sources, light))
         return samples
 
+    @staticmethod
+    def frame_name(view_id: int) -> str:
+        """The name of view ``view_id``: its id as the scene's files spell it, ``00000003``."""
+        return f"{view_id:08d}"
+
     def __getitem__(self, index: int) -> dict[str, Any]:
         index = self._check_index(index)
         ref = self.samples[index]
@@ -316,6 +328,19 @@ class MVSDataset(_ViewDataset):
             views.append(scene.read_view(vid, light=ref.light, depth=depth and scene.has_depth, points=points))
         cam = scene.cam(ref.ref)
         return self._finish(index, views, scene.name, (cam.depth_min, cam.depth_max))
+
+
+def selected_pairs(pairs: Sequence[io.ViewPair], frames: str | Sequence[str]) -> list[io.ViewPair]:
+    """The entries of a pair file whose reference view ``frames`` selects (:mod:`mvg.data.frames`,
+    views named by :meth:`MVSDataset.frame_name`), each with its selected sources only."""
+    ids = sorted({p.ref for p in pairs} | {s for p in pairs for s in p.sources})
+    keep = {ids[k] for k in select_frames([MVSDataset.frame_name(v) for v in ids], frames)}
+    out = []
+    for pair in pairs:
+        if pair.ref in keep:
+            chosen = [k for k, s in enumerate(pair.sources) if s in keep]
+            out.append(replace(pair, sources=tuple(pair.sources[k] for k in chosen), scores=tuple(pair.scores[k] for k in chosen)))
+    return out
 
 
 # ----------------------------------------------------------------------------- RGB-D sequences
@@ -384,6 +409,10 @@ class RGBDSequenceDataset(_ViewDataset):
             relative paths are taken from ``root``. Lines with fewer than ``num_views - 1`` sources
             are skipped. Without it, every frame is a reference and its sources are the nearest frames
             (:func:`select_sources_by_pose` with ``min_baseline``/``max_view_angle_deg``).
+        frames: optional frame selection by image stem (:mod:`mvg.data.frames`, e.g. ``"00087:"``):
+            the other frames are absent, as if the folder held only these: neither references nor
+            sources (a keyframe line naming one is skipped; a ``pair.txt`` line keeps its selected
+            sources). View ids are then positions in the selected frames' list.
         poses_file, intrinsics_file: override the detected file names.
         depth_range: fixed ``(min, max)``; None: per sample, the ``depth_percentiles`` of the
             reference depth widened by ``depth_margin`` (relative).
@@ -397,6 +426,7 @@ class RGBDSequenceDataset(_ViewDataset):
         poses: str,
         depth_scale: float | None = None,
         keyframes: str | Path | None = None,
+        frames: str | Sequence[str] | None = None,
         poses_file: str | Path | None = None,
         intrinsics_file: str | Path | None = None,
         min_baseline: float = 0.0,
@@ -464,7 +494,10 @@ class RGBDSequenceDataset(_ViewDataset):
         if not depth_scale > 0:
             raise ValueError(f"depth_scale: expected > 0, got {depth_scale}")
         self.depth_scale = float(depth_scale)
-        self.samples = self._select(keyframes, float(min_baseline), float(max_view_angle_deg))
+        every_frame = [p.name for p in self.image_paths]
+        if frames is not None:
+            self._keep_frames(select_frames([p.stem for p in self.image_paths], frames))
+        self.samples = self._select(keyframes, float(min_baseline), float(max_view_angle_deg), every_frame)
         if not self.samples:
             raise DataError(self.root, f"no samples: no reference frame has {self.num_views - 1} source frames")
 
@@ -517,7 +550,22 @@ class RGBDSequenceDataset(_ViewDataset):
             raise DataError(path, f"{matrices.shape[0]} intrinsics matrices for {count} frames (expected 1 or {count})")
         return matrices, None, path
 
-    def _select(self, keyframes: str | Path | None, min_baseline: float, max_view_angle_deg: float) -> list[SampleRef]:
+    def _keep_frames(self, positions: list[int]) -> None:
+        """Keep only the frames at ``positions`` (of the sorted frame list)."""
+        self.image_paths = [self.image_paths[k] for k in positions]
+        self.depth_paths = [self.depth_paths[k] for k in positions]
+        self.cam_from_world = self.cam_from_world[positions]
+        self.intrinsics = self.intrinsics[positions]
+
+    def frame_name(self, view_id: int) -> str:
+        """The name of frame ``view_id`` (a position in the frame list): its image's stem."""
+        return self.image_paths[view_id].stem
+
+    def _select(
+        self, keyframes: str | Path | None, min_baseline: float, max_view_angle_deg: float, every_frame: Sequence[str]
+    ) -> list[SampleRef]:
+        """The samples: of a keyframe file, or every frame with its nearest frames as sources.
+        ``every_frame``: the sequence's image names before a frame selection."""
         count = self.num_views - 1
         if keyframes is None:
             pairs = select_sources_by_pose(np.linalg.inv(self.cam_from_world), count, min_baseline=min_baseline, max_view_angle_deg=max_view_angle_deg)
@@ -526,20 +574,24 @@ class RGBDSequenceDataset(_ViewDataset):
         lines = [line.split() for line in io.read_scene_list(path)]
         if not lines:
             raise DataError(path, "empty keyframe file")
+        kept = {name: k for k, name in enumerate(p.name for p in self.image_paths)}  # name -> view id
         if len(lines[0]) == 1 and lines[0][0].isdigit():  # MVSNet pair.txt of frame positions
-            entries = [(p.ref, p.sources) for p in io.read_pair_file(path)]
-            for ref, sources in entries:
-                for pos in (ref, *sources):
-                    if not 0 <= pos < len(self.image_paths):
-                        raise DataError(path, f"frame index {pos} out of range (the sequence has {len(self.image_paths)} frames)")
+            entries = []
+            for pair in io.read_pair_file(path):
+                for pos in (pair.ref, *pair.sources):
+                    if not 0 <= pos < len(every_frame):
+                        raise DataError(path, f"frame index {pos} out of range (the sequence has {len(every_frame)} frames)")
+                if every_frame[pair.ref] in kept:  # a ranked list: the selected sources stay
+                    entries.append((kept[every_frame[pair.ref]], [kept[every_frame[s]] for s in pair.sources if every_frame[s] in kept]))
         else:
-            names = {p.name: k for p, k in zip(self.image_paths, range(len(self.image_paths)))}
+            known = set(every_frame)
             entries = []
             for lineno, tokens in enumerate(lines, 1):
-                unknown = [t for t in tokens if t not in names]
+                unknown = [t for t in tokens if t not in known]
                 if unknown:
                     raise DataError(path, f"line {lineno}: unknown frame {unknown[0]!r}")
-                entries.append((names[tokens[0]], tuple(names[t] for t in tokens[1:])))
+                if all(t in kept for t in tokens):  # a fixed group of frames: all selected, or skipped
+                    entries.append((kept[tokens[0]], [kept[t] for t in tokens[1:]]))
         return [SampleRef(0, ref, tuple(sources)) for ref, sources in entries if len(sources) >= count]
 
     def read_frame(self, position: int, *, depth: bool = True) -> RawView:
