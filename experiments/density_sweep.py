@@ -13,8 +13,8 @@ samples with the same hints (fmvg: aggregated from every view and occlusion-filt
 - ``unguided``: the best unguided network the project has (``--unguided CKPT``; default
   ``checkpoints/patchmatchnet-dtu.pt``, the upstream DTU-trained PatchmatchNet), run without hints.
 
-Test sets: the last 40 % of the HoloLens sequence (352x512, 4 views, the part no shipped network
-was fine-tuned on), the synthetic 256x320 test scenes (5 views), and ICL-NUIM living room 1
+Test sets: the HoloLens test part (frames 00087-00142, ``runner.HOLOLENS_PARTS``; 352x512, 4
+views, the part no shipped network was fine-tuned on), the synthetic 256x320 test scenes (5 views), and ICL-NUIM living room 1
 (480x640, 4 views, exact depth, first ``--icl-limit`` samples). Hint conditions: densities 0,
 0.1, 0.5, 1, 3 and 10 %; 3 % with 1 % relative noise and 5 % outliers (``noisy``); 3 % along
 scan lines (``lines``); every one on HoloLens, a subset on the others (:data:`SET_CONDITIONS`;
@@ -34,13 +34,15 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from runner import REPO, RESULTS, SHARED_DATA, _mvg, configure_logging, hololens_parts, markdown_table
-from runner import write_results_section
+from runner import HOLOLENS, REPO, RESULTS, SHARED_DATA, _mvg, configure_logging, hololens_args, markdown_table
+from runner import shown, write_results_section
 
-SECTION = "Against interpolation and the upstream weights (this session)"
+SECTION = "Against interpolation and the upstream weights"
 #: The full tables (docs/results/density.md; runner.RESULT_PAGES).
 FULL_SECTION = "Error against hint density: interpolation, prior and networks"
 PLOT = REPO / "docs" / "images" / "density_sweep.png"
+#: The frames of the HoloLens test part, as the docs name them.
+HOLOLENS_FRAMES_SHOWN = "00087-00142"
 DENSITIES = (0.0, 0.001, 0.005, 0.01, 0.03, 0.1)
 #: condition name -> extra ``mvg eval`` arguments.
 CONDITIONS: dict[str, tuple[str, ...]] = {
@@ -56,16 +58,15 @@ SET_CONDITIONS = {
     "icl": ("d0", "d0.005", "d0.03"),
 }
 METRICS = ("err_rel_0.02", "err_rel_0.02_nonhint")
+SET_TITLES = {"hololens": "HoloLens test part", "synth": "synthetic test scenes", "icl": "ICL-NUIM"}
 
 
 def test_sets(icl_limit: int) -> dict[str, tuple[str, ...]]:
     """name -> ``mvg eval`` data arguments."""
     from pretrained import synth256
 
-    _, hololens_test = hololens_parts(0.6)
     return {
-        "hololens": ("--data", str(hololens_test), "--layout", "rgbd", "--poses", "world_from_cam",
-                     "--depth-scale", "1000", "--views", "4", "--data-option", "keyframes=keyframes.txt"),
+        "hololens": (*hololens_args("test"), "--views", "4"),
         "synth": ("--data", synth256(), "--split", "test", "--views", "5"),
         "icl": ("--data", str(SHARED_DATA / "iclnuim-livingroom1-synthetic"), "--layout", "rgbd",
                 "--poses", "world_from_cam", "--views", "4", "--data-option", "min_baseline=0.1",
@@ -137,53 +138,37 @@ def target_checks(test_set: str) -> list[str]:
     return lines
 
 
-# -- the plot (OpenCV; no plotting library is a dependency) -------------------------------------
+# -- the plot (mvg.viz: OpenCV; no plotting library is a dependency) ------------------------------
 
-_COLOURS = {"interpolation": (0, 0, 0), "prior": (120, 120, 120), "bilateral": (0, 150, 70), "recommended": (30, 90, 220), "unguided": (220, 60, 40)}
+_COLOURS = {"interpolation": (0, 0, 0), "prior": (120, 120, 120), "bilateral": (70, 150, 0), "recommended": (220, 90, 30), "unguided": (40, 60, 220)}
+#: Where density 0 sits on the chart's log axis (a decade below its lowest density).
+_ZERO_AT = 0.0003
 
 
-def _panel(test_set: str, metric: str, size: tuple[int, int] = (360, 480)):
-    """One chart: ``metric`` against density (log axis; 0 % drawn at the left edge)."""
-    import cv2
-    import numpy as np
+def _panel(test_set: str, metric: str):
+    """One chart: ``metric`` against hint density (log axis; no hints at the left edge)."""
+    from mvg.viz import line_chart
 
-    height, width = size
-    image = np.full((height, width, 3), 255, np.uint8)
-    left, right, top, bottom = 60, 20, 30, 50
-    xs = [math.log10(d) if d > 0 else math.log10(0.0003) for d in DENSITIES]
-    x0, x1 = min(xs), max(xs)
-    values = {m: [load(m, test_set, f"d{d:g}") for d in DENSITIES] for m in METHODS}
-    y_max = max([v[metric] for vs in values.values() for v in vs if v is not None] + [0.05])
-    y_max = min(1.0, math.ceil(y_max * 10) / 10)
+    def x(density: float) -> float:
+        return math.log10(density if density > 0 else _ZERO_AT)
 
-    def point(x: float, y: float) -> tuple[int, int]:
-        px = left + (x - x0) / (x1 - x0) * (width - left - right)
-        py = height - bottom - y / y_max * (height - top - bottom)
-        return int(round(px)), int(round(py))
-
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    cv2.rectangle(image, point(x0, 0), point(x1, y_max), (200, 200, 200), 1)
-    for tick in np.linspace(0, y_max, 6):
-        cv2.putText(image, f"{tick:.2f}", (5, point(x0, tick)[1] + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    for d, x in zip(DENSITIES, xs):
-        label = "0" if d == 0 else f"{d * 100:g}%"
-        px = point(x, 0)[0]
-        cv2.putText(image, label, (px - 12, height - bottom + 18), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    for method, series in values.items():
-        pts = [point(x, v[metric]) for x, v in zip(xs, series) if v is not None and not (method in ("interpolation", "prior") and x == xs[0])]
-        if method == "unguided" and series[0] is not None:  # no hints: a horizontal reference line
-            y = series[0][metric]
-            pts = [point(x0, y), point(x1, y)]
-        for a, b in zip(pts, pts[1:]):
-            cv2.line(image, a, b, _COLOURS[method], 2, cv2.LINE_AA)
-        for p in pts if method != "unguided" else []:
-            cv2.circle(image, p, 3, _COLOURS[method], -1, cv2.LINE_AA)
-    cv2.putText(image, f"{test_set}: {metric} vs hint density", (left, 20), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    for i, method in enumerate(METHODS):
-        y = top + 15 + 16 * i
-        cv2.line(image, (width - 150, y - 4), (width - 130, y - 4), _COLOURS[method], 2)
-        cv2.putText(image, method, (width - 125, y), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    return image[:, :, ::-1]  # RGB
+    series, levels = {}, {}
+    for method in METHODS:
+        values = [(d, load(method, test_set, f"d{d:g}")) for d in DENSITIES]
+        if method == "unguided":  # no hints: a level across the chart
+            if values[0][1] is not None:
+                levels[method] = values[0][1][metric]
+            continue
+        points = [(x(d), v[metric]) for d, v in values if v is not None and not (d == 0 and method in ("interpolation", "prior", "bilateral"))]
+        if points:
+            series[method] = points
+    ticks = [(x(d), "none" if d == 0 else f"{d * 100:g} %") for d in DENSITIES]
+    pixels = "non-hint pixels" if metric.endswith("_nonhint") else "all valid pixels"
+    return line_chart(
+        series, levels=levels, x_ticks=ticks, colors=_COLOURS, size=(420, 480),
+        title=f"{SET_TITLES[test_set]}: {metric.removesuffix('_nonhint')} against hint density",
+        y_label=f"fraction of {pixels} more than 2 % off", x_label="hints, fraction of the valid-depth pixels (log)",
+    )  # fmt: skip
 
 
 def plot(test_sets: Sequence[str]) -> Path:
@@ -196,7 +181,7 @@ def plot(test_sets: Sequence[str]) -> Path:
     return PLOT
 
 
-#: What the numbers say (session 10; rewrite when the rows change).
+#: What the numbers say (rewrite when the rows change).
 FINDINGS = """\
 **Where each wins.** On the HoloLens test part the recommended model (`checkpoints/recommended.pt`;
 `experiments/recommended.py`) is the best method at every density and condition. It drops outlier
@@ -214,9 +199,9 @@ keep the fits from averaging across them (`bilateral`, colour alone on the raw h
 tells them apart, even though on its own it is far off (`err_rel_0.02_nonhint` 0.77 at 0.1 %, 0.67 at
 0.5 % on the first 8 frames): only its relative changes enter, as a weight, so a network wrong in scale
 or by 10 % still marks the edge. That is what the network adds: 0.1 % 0.274 -> 0.245, 0.5 % 0.107
--> 0.097, lines 0.068 -> 0.062 against the colour-only prior of session 9. The outlier rejection is
+-> 0.097, lines 0.068 -> 0.062 against a colour-only fill of the same cleaned hints. The outlier rejection is
 what the noisy column measures (`bilateral` on the raw hints: 0.163). On the 17 test keyframes not
-used to choose the fill's settings (cached batches, scratch numpy fill): 0.1 % 0.218 vs
+used to choose the fill's settings (cached batches, a numpy fill outside these scripts): 0.1 % 0.218 vs
 interpolation 0.291 (0.75x), 0.5 % 0.081 vs 0.128 (0.64x), lines 0.053 vs 0.071 (0.74x), noisy
 0.049 vs 0.130 (0.37x). On the synthetic scenes it wins everywhere too (0.5 % 0.112 vs 0.163,
 0.69x; 3 % 0.047 vs 0.066; noisy 0.072 vs 0.128), and without hints it is the DTU network (0.184,
@@ -228,18 +213,28 @@ the worst ratio over ICL-NUIM samples 10-19 and the 8 HoloLens frames instead: s
 means, guide 0.05, ICL-NUIM 0.5 % 0.77x there, but HoloLens 0.1 % 0.81x and lines 0.81x on the
 held-out frames, so the recommended model keeps the HoloLens choice). Two per-frame choices between the
 HoloLens setting and ICL-NUIM's (1x1 colours, spatial 0.4, guide 0.07) were measured and not kept
-(session 11, the first 8 HoloLens frames at 0.1 %, 0.5 % and lines, ICL-NUIM samples 10-19 at 0.5 %;
-scratch scripts): an image-noise estimate (Immerkær's Laplacian one) does not separate the two sets
+(on the first 8 HoloLens test keyframes at 0.1 %, 0.5 % and lines, ICL-NUIM samples 10-19 at 0.5 %;
+measured outside these scripts): an image-noise estimate (Immerkær's Laplacian one) does not separate the two sets
 (HoloLens 0.43-1.58, ICL-NUIM 1.04-1.16 grey levels of 255), so it is not noise that differs; and a
 two-fold cross-validation on each frame's own hints picks the better setting on all 10 ICL-NUIM
 samples (1x1: 0.081 vs 0.088) but on HoloLens only on 5 of 8 frames at 0.1 % and at 0.5 % and 1 of 8
 on scan lines (the sensor hints it validates against are themselves noisy), so that the chosen fills
 lose to the fixed 5x5 setting there (0.5 %: 0.132 vs 0.131). The blend head is untrained (w = 0.998, it takes the prior); a head trained 900 steps on
-the plane prior (session 8) did not beat its prior."""
+the plane prior (`experiments/recommended.py --export none`) did not beat its prior."""
 
 
-def _shown(path: Path) -> str:
-    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+def hololens_commands(unguided: Path, recommended: Path) -> str:
+    """How to reproduce any cell of the HoloLens table with one ``mvg eval`` (as :func:`run_one` runs it)."""
+    data = " ".join(hololens_args("test", check=False, root=shown(HOLOLENS)))
+    example = load("interpolation", "hololens", "d0.03")
+    value = f" ({example['err_rel_0.02_nonhint']:.4f})" if example is not None else ""
+    conditions = "; ".join(f"{name}: `{' '.join(args)}`" for name, args in CONDITIONS.items() if name in ("noisy", "lines"))
+    return (
+        f"Each HoloLens cell is one command; interpolation at 3 %{value}: `mvg eval --baseline interpolation {data} --views 4 "
+        f"--guidance fmvg --density 0.03 --seed 0`. Other rows: `--baseline prior`, `--baseline bilateral`, "
+        f"`--ckpt {shown(recommended)}`, unguided `--ckpt {shown(unguided)} --guidance none` (no density); other "
+        f"columns: `--density D` (d0.001: `--density 0.001`), {conditions}. The whole table: `python experiments/density_sweep.py`."
+    )
 
 
 def report(test_sets: Sequence[str], unguided: Path, recommended: Path) -> int:
@@ -252,18 +247,21 @@ def report(test_sets: Sequence[str], unguided: Path, recommended: Path) -> int:
             parts.append(f"Targets of the recommended model on {name}:\n\n" + "\n".join(checks))
     body = "\n\n".join(parts)
     body += f"\n\n![error against density](../images/{PLOT.name})\n\n"
-    body += f"`unguided` = `{_shown(unguided)}` without hints; `recommended` = `{_shown(recommended)}`. "
-    body += "Regenerate: `python experiments/density_sweep.py`."
+    body += f"`unguided` = `{shown(unguided)}` without hints; `recommended` = `{shown(recommended)}`. "
+    body += hololens_commands(unguided, recommended)
     body = f"{FINDINGS}\n\n{body}"
     print(body)
     plot(test_sets)
     write_results_section(FULL_SECTION, body)
-    short = f"HoloLens test part (352x512), `err_rel_0.02_nonhint`:\n\n{table(test_sets[0], 'err_rel_0.02_nonhint')}\n\n"
+    short = (f"HoloLens test part (frames {HOLOLENS_FRAMES_SHOWN} of `{shown(HOLOLENS)}`, 25 keyframes at 352x512, 3 sources), "
+             "`err_rel_0.02_nonhint`: the share of the valid pixels *without a hint* more than 2 % off (with no hints, "
+             f"of every valid pixel):\n\n{table(test_sets[0], 'err_rel_0.02_nonhint')}\n\n")
+    short += hololens_commands(unguided, recommended) + "\n\n"
     short += f"![error against density](images/{PLOT.name})\n\n"
     short += ("The recommended model (cleaned hints, their plane-fit prior weighted by colour and by the guided network's own "
               "depth, the upstream DTU PatchmatchNet without hints) beats interpolation at every density, with noisy hints "
-              "and on scan lines (0.42-0.75x on HoloLens; 0.57-0.71x on the synthetic scenes; 0.87-0.91x on ICL-NUIM, where "
-              "the colour-only fill does better). Full tables and why: "
+              "and on scan lines (non-hint pixels: 0.42-0.75x on HoloLens; 0.57-0.71x on the synthetic scenes; 0.87-0.91x on "
+              "ICL-NUIM, where the colour-only fill does better). Full tables and why: "
               "[results/density.md](results/density.md); `python experiments/density_sweep.py`.")
     write_results_section(SECTION, short)
     return 0

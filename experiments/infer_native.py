@@ -31,7 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from runner import RESULTS, hololens_parts, write_results_section  # noqa: E402
+from runner import HOLOLENS, RESULTS, hololens, write_results_section  # noqa: E402
 
 METHODS = ("recommended", "interpolation", "bilateral")
 REGIONS = ("frame", "crop", "border")
@@ -85,11 +85,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def test_part():
-    """The HoloLens test part (:func:`runner.hololens_parts`) as an RGB-D dataset of 4-view keyframes."""
+    """The HoloLens test part (:data:`runner.HOLOLENS_PARTS`) as an RGB-D dataset of 4-view keyframes."""
     from mvg.data import RGBDSequenceDataset
 
-    _, test_root = hololens_parts(0.6)
-    return RGBDSequenceDataset(test_root, poses="world_from_cam", depth_scale=1000, keyframes="keyframes.txt", num_views=4)
+    return RGBDSequenceDataset(HOLOLENS, poses="world_from_cam", depth_scale=1000, num_views=4, **hololens("test"))
 
 
 def estimators() -> dict:

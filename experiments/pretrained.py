@@ -28,7 +28,7 @@ import json
 import sys
 from pathlib import Path
 
-from runner import METRICS, REPO, RESULTS, RUNS, Row, _mvg, configure_logging, evaluate, hololens_parts
+from runner import METRICS, REPO, RESULTS, RUNS, Row, _mvg, configure_logging, evaluate, hololens_args
 from runner import markdown_table, synth_scenes, train, write_results_section
 
 DTU = "pt-patchmatchnet-dtu"
@@ -47,10 +47,9 @@ def synth256() -> str:
     return synth_scenes("synth256", scenes=32, views=6, height=256, width=320, seed=2027)
 
 
-def hololens_args(root: str | Path) -> tuple[str, ...]:
-    """The HoloLens part at its native size (540x360 centre-cropped to 512x352), 3 sources."""
-    return ("--data", str(root), "--layout", "rgbd", "--poses", "world_from_cam", "--depth-scale", "1000",
-            "--views", "4", "--data-option", "keyframes=keyframes.txt")  # fmt: skip
+def hololens_native(part: str) -> tuple[str, ...]:
+    """A part of the HoloLens sequence at its native size (540x360 centre-cropped to 512x352), 3 sources."""
+    return (*hololens_args(part), "--views", "4")
 
 
 def imported_dtu() -> Path:
@@ -64,7 +63,7 @@ def imported_dtu() -> Path:
     return last
 
 
-def rows(variant: str, synth_iters: int, hololens_iters: int, finetune_root: str) -> list[Row]:
+def rows(variant: str, synth_iters: int, hololens_iters: int) -> list[Row]:
     hints = VARIANTS[variant]
     synth = Row(
         f"pt-patchmatchnet-{variant}-synth",
@@ -76,9 +75,8 @@ def rows(variant: str, synth_iters: int, hololens_iters: int, finetune_root: str
     )  # fmt: skip
     tune = Row(
         f"pt-patchmatchnet-{variant}",
-        ("--model", "patchmatchnet", "--guidance", "fmvg", "--data", finetune_root, "--layout", "rgbd",
-         "--poses", "world_from_cam", "--depth-scale", "1000", "--views", "4", *hints, *COMMON,
-         "--set", "data.options.keyframes=keyframes.txt"),
+        ("--model", "patchmatchnet", "--guidance", "fmvg", *hololens_args("finetune", command="train"), "--views", "4",
+         *hints, *COMMON),
         hololens_iters,
         init=synth.name,
         threads=1,
@@ -86,14 +84,14 @@ def rows(variant: str, synth_iters: int, hololens_iters: int, finetune_root: str
     return [synth, tune]
 
 
-def evaluate_all(name: str, test_root: str, *, threads: int) -> None:
+def evaluate_all(name: str, *, threads: int) -> None:
     """Every test of row ``name`` (a trained row, or ``interpolation``); an unguided network only
     without hints (it would ignore them)."""
     unguided = name in UNGUIDED
     for cond, density in DENSITIES.items():
         if unguided and density > 0:
             continue
-        args = (*hololens_args(test_root), "--guidance", "fmvg", "--density", f"{density:g}", "--seed", "0")
+        args = (*hololens_native("test"), "--guidance", "fmvg", "--density", f"{density:g}", "--seed", "0")
         _one(name, f"hololens352-{cond}", args, threads)
     for cond, density in (("d0", 0.0), ("d0.03", 0.03)):
         if unguided and density > 0:
@@ -135,7 +133,7 @@ ORDER = ("interpolation", DTU, "pt-patchmatchnet-fmvg", "pt-patchmatchnet-rand",
          "old-patchmatchnet-fmvg", "pt-patchmatchnet-fmvg-synth", "pt-patchmatchnet-rand-synth")  # fmt: skip
 
 
-#: What the numbers say (session 7; rewrite when the rows change).
+#: What the numbers say (rewrite when the rows change).
 NOTE = """\
 HoloLens test part at its native 352x512 (25 keyframes, 3 sources), fmvg hints, seed 0;
 synthetic: the 256x320 test scenes (18 images). The upstream DTU-trained PatchmatchNet, imported
@@ -181,18 +179,17 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging()
     if args.report_only:
         return report()
-    finetune_root, test_root = (str(p) for p in hololens_parts(0.6))
     imported_dtu()
     names = ["interpolation", DTU, *link_shipped()]
     for variant in args.rows:
-        for row in rows(variant, args.synth_iters, args.hololens_iters, finetune_root):
+        for row in rows(variant, args.synth_iters, args.hololens_iters):
             if not args.eval_only:
                 train(row)
         names.append(f"pt-patchmatchnet-{variant}")
     if not args.train_only:
         for name in names:
             if name == "interpolation" or (RUNS / name / "last.pt").exists():
-                evaluate_all(name, test_root, threads=2)
+                evaluate_all(name, threads=2)
     return report()
 
 

@@ -2,7 +2,7 @@
 (``checkpoints/patchmatchnet-fmvg-dtu-robust.pt``, fine-tuned from the upstream DTU weights) blended
 per pixel with its hints' dense prior by a trained U-Net head (:class:`mvg.models.blend.HintBlend`:
 outlier hints dropped first, then ``log depth = w log prior + (1 - w) log mvs + r``; the prior is
-``bilateral_mvs`` (session 10): plane fits to each pixel's nearest hints weighted by similarity in
+``bilateral_mvs``: plane fits to each pixel's nearest hints weighted by similarity in
 colour and in the network's own depth, :func:`mvg.hints.bilateral_fill` with
 :data:`mvg.baselines.BILATERAL_MVS`, so the network shows the prior where depth edges are); a sample
 without hints goes to the upstream DTU-trained PatchmatchNet (``checkpoints/patchmatchnet-dtu.pt``),
@@ -28,7 +28,7 @@ The network stays frozen, so it runs once per training sample and hint draw, not
 
 **What ships** (``--export untrained``, the default): the head as built, so the model is the
 ``bilateral_mvs`` prior of the outlier-cleaned hints (``w = 0.998``) and, where no hint exists, the DTU
-PatchmatchNet. Trained 900 steps (session 8, ``--export none``, with the plane prior), the head did
+PatchmatchNet. Trained 900 steps (``--export none``, with the plane prior), the head did
 not beat its own prior on held-out
 HoloLens frames (6 test keyframes, ``err_rel_0.02_nonhint``: 0.1 % 0.389 vs 0.372, 0.5 % 0.169 vs
 0.159, lines 0.095 vs 0.095, noisy 0.102 vs 0.101, 3 % 0.053 vs 0.052), and an L1-trained one was
@@ -52,7 +52,7 @@ from pathlib import Path
 
 import torch
 
-from runner import REPO, RUNS, _mvg, configure_logging, hololens_parts
+from runner import HOLOLENS, REPO, RUNS, _mvg, configure_logging, hololens
 
 from pretrained import synth256
 
@@ -71,11 +71,10 @@ def data_configs() -> dict[str, object]:
     """name -> the :class:`mvg.config.DataConfig` of a training set (hints drawn per sample)."""
     from mvg.config import DataConfig
 
-    finetune, _ = hololens_parts(0.6)
     options = {"hint_augment": AUGMENT}
     return {
-        "hololens": DataConfig(root=str(finetune), layout="rgbd", guidance="fmvg", num_views=4, poses="world_from_cam",
-                               depth_scale=1000.0, options={**options, "keyframes": "keyframes.txt"}),
+        "hololens": DataConfig(root=str(HOLOLENS), layout="rgbd", guidance="fmvg", num_views=4, poses="world_from_cam",
+                               depth_scale=1000.0, options={**options, **hololens("finetune")}),
         "synth": DataConfig(root=synth256(), guidance="fmvg", num_views=5, split="train", options=options),
     }  # fmt: skip
 

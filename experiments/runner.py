@@ -14,7 +14,6 @@ import argparse
 import json
 import logging
 import os
-import shutil
 import subprocess
 import sys
 from collections.abc import Mapping, Sequence
@@ -156,45 +155,41 @@ def export_weights(row: Row, dest: Path) -> Path:
     return dest
 
 
-def hololens_parts(fraction: float = 0.6) -> tuple[Path, Path]:
-    """Split the HoloLens sequence in time: the first ``fraction`` of frames and the rest.
-
-    Returns two RGB-D sequence folders under ``$MVG_RUNS/data`` made of symbolic links to
-    ../shared/data/dvmvs-hololens (no data is copied), with their own poses.txt and keyframe lists,
-    so no frame of the test part is seen during fine-tuning, as reference or as source.
-    """
-    src = SHARED_DATA / "dvmvs-hololens"
-    if not src.is_dir():
-        raise FileNotFoundError(f"{src}: the HoloLens sequence is needed (set MVG_SHARED_DATA)")
-    frames = sorted(p.stem for p in (src / "images").glob("*.png"))
-    poses = (src / "poses.txt").read_text().splitlines()
-    cut = int(round(len(frames) * fraction))
-    parts = {"hololens-finetune": range(0, cut), "hololens-test": range(cut, len(frames))}
-    keyframes = (src / "keyframes" / "keyframe+hololens-dataset+000+nmeas+3").read_text().splitlines()
-    outs = []
-    for name, index_range in parts.items():
-        out = RUNS / "data" / name
-        outs.append(out)
-        if (out / "keyframes.txt").is_file():  # made by an earlier run (the last file written)
-            continue
-        if out.exists():
-            shutil.rmtree(out)
-        for sub in ("images", "depth"):
-            (out / sub).mkdir(parents=True)
-        kept = [frames[i] for i in index_range]
-        for stem in kept:
-            for sub in ("images", "depth"):
-                (out / sub / f"{stem}.png").symlink_to(src / sub / f"{stem}.png")
-        (out / "poses.txt").write_text("\n".join(poses[i] for i in index_range) + "\n")
-        shutil.copy(src / "K.txt", out / "K.txt")
-        kept_set = set(kept)
-        lines = [line for line in keyframes if line.split() and all(_stem(t) in kept_set for t in line.split())]
-        (out / "keyframes.txt").write_text("\n".join(lines) + "\n")
-    return outs[0], outs[1]
+#: The HoloLens walk-through (140 frames, real sensor depth) and its keyframe list (DeepVideoMVS's:
+#: a reference and up to 3 sources per line).
+HOLOLENS = SHARED_DATA / "dvmvs-hololens"
+HOLOLENS_KEYFRAMES = "keyframes/keyframe+hololens-dataset+000+nmeas+3"
+#: The sequence split in time, as ``--frames`` selections: the first 60 % of its frames (00003 to
+#: 00086) for fine-tuning, the rest (00087 to 00142), the *test part*, for testing. A selection
+#: leaves the other frames out as references and as sources, so no test frame is seen in
+#: fine-tuning; a part gives the samples and hints of a folder holding only its frames
+#: (tests/test_frames.py).
+HOLOLENS_PARTS = {"finetune": ":00086", "test": "00087:"}
 
 
-def _stem(token: str) -> str:
-    return Path(token).stem
+def hololens(part: str, *, check: bool = True) -> dict[str, str]:
+    """The dataset options (``RGBDSequenceDataset`` keywords) of a part of the HoloLens sequence:
+    its keyframes and its frames (``check``: the sequence must be there)."""
+    if check and not HOLOLENS.is_dir():
+        raise FileNotFoundError(f"{HOLOLENS}: the HoloLens sequence is needed (set MVG_SHARED_DATA)")
+    return {"keyframes": HOLOLENS_KEYFRAMES, "frames": HOLOLENS_PARTS[part]}
+
+
+def hololens_args(part: str, *, command: str = "eval", check: bool = True, root: str | None = None) -> tuple[str, ...]:
+    """The ``mvg eval`` (or ``mvg train``) data arguments of a part of the HoloLens sequence: the
+    sequence (``root``: as written, default its path), its layout (mm depth, camera-to-world
+    poses), keyframes and frames."""
+    options = hololens(part, check=check)
+    keyframes = ("--data-option", f"keyframes={options['keyframes']}")
+    if command == "train":
+        keyframes = ("--set", f"data.options.keyframes={options['keyframes']}")
+    return ("--data", root or str(HOLOLENS), "--layout", "rgbd", "--poses", "world_from_cam", "--depth-scale", "1000",
+            "--frames", options["frames"], *keyframes)  # fmt: skip
+
+
+def shown(path: Path) -> str:
+    """``path`` as the docs write it: relative to the repository (``../shared/data/...``)."""
+    return os.path.relpath(path, REPO)
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
@@ -289,12 +284,11 @@ def synth_test(*extra: str, name: str = "synth-test") -> Test:
     return Test(name, ("--data", synth_data(), "--split", "test", "--views", "5", "--seed", "0", *extra))
 
 
-def hololens_test(test_root: str | Path, *extra: str, name: str = "hololens-test") -> Test:
-    """The last 40 % of the HoloLens sequence at 128x192, 3 sources, hints sampled from the sensor depth."""
+def hololens_test(*extra: str, name: str = "hololens-test") -> Test:
+    """The HoloLens test part (:data:`HOLOLENS_PARTS`) at 128x192, 3 sources, hints sampled from the sensor depth."""
     return Test(
         name,
-        ("--data", str(test_root), "--layout", "rgbd", "--poses", "world_from_cam", "--depth-scale", "1000",
-         "--views", "4", "--density", "0.03", "--seed", "0", "--data-option", "keyframes=keyframes.txt",
+        (*hololens_args("test"), "--views", "4", "--density", "0.03", "--seed", "0",
          "--data-option", "height=128", "--data-option", "width=192", *extra),
     )  # fmt: skip
 

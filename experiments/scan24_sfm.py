@@ -1,4 +1,4 @@
-"""DTU scan 24 reconstructed with guidance from its own SfM points (issue: photos to guided MVS).
+"""DTU scan 24 reconstructed from its photos alone, guided by its own SfM points.
 
 One command::
 
@@ -6,20 +6,22 @@ One command::
 
 1. ``mvg sfm`` on ../shared/data/dtu-scan24-subset/images (skipped when ``--scene`` exists);
 2. ``mvg reconstruct --hints sfm --guidance fmvg`` (or ``--guidance none``) at ``--size``;
-3. pictures in ``--out`` (``scan24_sfm_NAME.png``): the reference image, its single-view SfM
-   hints, the aggregated and occlusion-filtered hints of 5 views, the predicted depth, and the
-   fused point cloud splatted into the reference camera and into a camera turned by 20 degrees.
+3. pictures in ``--out`` (``scan24_sfm_NAME.png``): a row of the reference image, its single-view
+   SfM hints, the hints of 5 views aggregated and then occlusion-filtered, and a row of the
+   reference image, the predicted depth and the fused point cloud splatted into the reference
+   camera and into a camera turned by 20 degrees (depth and hints with colour bars in the SfM
+   model's units, which are COLMAP's arbitrary ones).
 
-``--compare LABEL=NAME:HxW ...`` instead draws earlier runs side by side, a row each
-(``scan24_compare.png``). The pictures of docs/RESULTS.md::
+``--compare LABEL=NAME:HxW ...`` instead draws earlier runs in one picture, a labelled row each
+(``scan24_compare.png``). The picture of docs/RESULTS.md::
 
-    python experiments/scan24_sfm.py                                  # the demo network, 288x384
+    python experiments/scan24_sfm.py                                  # the packaged guided model, 288x384
     python experiments/scan24_sfm.py --ckpt checkpoints/patchmatchnet-dtu.pt --guidance none \
         --size 576x768 --name dtu-unguided
     python experiments/scan24_sfm.py --ckpt checkpoints/patchmatchnet-fmvg-dtu.pt --size 576x768 --name dtu-fmvg
-    python experiments/scan24_sfm.py --compare "demo CAS-MVSNet, fmvg, 288x384=guided:288x384" \
+    python experiments/scan24_sfm.py --compare "packaged guided model (mvg demo's), fmvg SfM hints, 288x384=guided:288x384" \
         "upstream DTU PatchmatchNet, unguided, 576x768=dtu-unguided:576x768" \
-        "PatchmatchNet DTU+fmvg fine-tuned, 576x768=dtu-fmvg:576x768"
+        "DTU PatchmatchNet fine-tuned with fmvg hints, fmvg SfM hints, 576x768=dtu-fmvg:576x768"
 """
 
 from __future__ import annotations
@@ -79,19 +81,27 @@ def reconstruct(scene: Path, recon: Path, ckpt: Path | None, guidance: str, size
                     "--out", str(recon)], check=True)  # fmt: skip
 
 
-def views(scene: Path, size: tuple[int, int]) -> tuple[dict, dict]:
-    """The reference sample with its single-view SfM hints, and with the fmvg hints of 5 views."""
+def views(scene: Path, size: tuple[int, int], guidance: tuple[str, ...] = ("g",)) -> list[dict]:
+    """The reference sample with the SfM hints of each hint mode of ``guidance`` (``g``: its own
+    view's; ``mvg``: 5 views' aggregated; ``fmvg``: and occlusion-filtered)."""
     common = dict(num_views=5, height=size[0], width=size[1], hint_source="sfm", fixed_hints=True, density=1.0)
-    return MVSDataset(scene, guidance="g", **common)[0], MVSDataset(scene, guidance="fmvg", **common)[0]
+    return [MVSDataset(scene, guidance=mode, **common)[0] for mode in guidance]
 
 
-def result_row(label: str, recon: Path, single: dict, size: tuple[int, int], out_size: tuple[int, int]) -> list:
-    """``[depth, cloud, cloud turned 20 degrees]`` panels of one reconstruction, at ``out_size``."""
-    import cv2
+#: The unit of depth in the pictures: the SfM model's (COLMAP's scale is arbitrary).
+UNIT = "SfM units"
 
+
+def reference_tile(single: dict, out_size: tuple[int, int]) -> viz.Tile:
+    """The reference image at ``out_size``."""
+    image = viz.to_rgb8(single["images"][0])
+    return viz.Tile("reference image", viz.resized(image, out_size, smooth=True))
+
+
+def result_row(recon: Path, single: dict, size: tuple[int, int], out_size: tuple[int, int]) -> list[viz.Tile]:
+    """``[reference image, depth, cloud, cloud turned 20 degrees]`` of one reconstruction, at ``out_size``."""
     lo, hi = float(single["depth_min"]), float(single["depth_max"])
     depth = read_pfm(recon / "depth_est" / f"{int(single['view_ids'][0]):08d}.pfm")
-    depth = cv2.resize(depth, out_size[::-1], interpolation=cv2.INTER_NEAREST)
     cloud = trimesh.load(recon / "fused.ply")
     points, colors = np.asarray(cloud.vertices), np.asarray(cloud.colors)
     scale = out_size[0] / size[0]
@@ -100,9 +110,10 @@ def result_row(label: str, recon: Path, single: dict, size: tuple[int, int], out
     cam = single["ref_cam_from_world"].double().numpy()
     centre = np.median(points, axis=0) if len(points) else np.zeros(3)
     return [
-        (f"{label}: depth", viz.colorize_depth(depth, lo, hi)),
-        (f"fused cloud ({len(points)} pts)", splat(points, colors, intrinsics, cam, out_size)),
-        ("fused cloud, turned 20 deg", splat(points, colors, intrinsics, turned(cam, centre, 20.0), out_size)),
+        reference_tile(single, out_size),
+        viz.Tile(f"depth ({UNIT})", viz.resized(viz.colorize_depth(depth, lo, hi), out_size), viz.Scale("depth", lo, hi)),
+        viz.Tile(f"fused cloud ({len(points)} points)", splat(points, colors, intrinsics, cam, out_size)),
+        viz.Tile("fused cloud, turned 20 deg", splat(points, colors, intrinsics, turned(cam, centre, 20.0), out_size)),
     ]
 
 
@@ -118,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scene", type=Path, default=RUNS / "data" / "dtu-scan24-sfm")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "images")
-    parser.add_argument("--ckpt", type=Path, default=None, help="default: the packaged guided demo network")
+    parser.add_argument("--ckpt", type=Path, default=None, help="default: the packaged guided model (mvg demo's)")
     parser.add_argument("--guidance", default="fmvg", help="fmvg (SfM hints of 5 views), or none (unguided)")
     parser.add_argument("--size", type=parse_size, default=(288, 384), help="HEIGHTxWIDTH of the depth maps")
     parser.add_argument("--name", default="guided", help="pictures go to scan24_sfm_NAME.png")
@@ -133,31 +144,38 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     out_size = (288, 384)
     if args.compare:
-        rows = []
+        rows, labels = [], []
         for item in args.compare:
-            label, _, rest = item.partition("=")
+            label, _, rest = item.rpartition("=")
             name, _, size_text = rest.partition(":")
             size = parse_size(size_text)
-            single, _ = views(args.scene, size)
-            rows.append(result_row(label, recon_dir(name), single, size, out_size))
+            (single,) = views(args.scene, size)
+            rows.append(result_row(recon_dir(name), single, size, out_size))
+            labels.append(label)
         path = args.out / "scan24_compare.png"
-        viz.save_png(path, viz.grid(rows))
+        viz.save_png(path, viz.grid(rows, row_labels=labels))
         print(f"wrote {path}")
         return 0
     recon = recon_dir(args.name)
     reconstruct(args.scene, recon, args.ckpt, args.guidance, args.size)
-    single, fused_hints = views(args.scene, args.size)
-    image = cv2_resize(single["images"][0].permute(1, 2, 0).numpy(), out_size)
+    single, aggregated, filtered = views(args.scene, args.size, ("g", "mvg", "fmvg"))
     lo, hi = float(single["depth_min"]), float(single["depth_max"])
     radius = viz.default_hint_radius(*args.size)
-    hint_panels = [
-        ("reference image", viz.to_rgb8(image)),
-        (f"SfM hints, 1 view ({int((single['hints'] > 0).sum())})",
-         cv2_resize(viz.colorize_hints(single["hints"][0], lo, hi, radius=radius), out_size)),
-        (f"fmvg hints, 5 views ({int((fused_hints['hints'] > 0).sum())})",
-         cv2_resize(viz.colorize_hints(fused_hints["hints"][0], lo, hi, radius=radius), out_size)),
-    ]  # fmt: skip
-    panel = viz.grid([hint_panels, result_row(args.guidance, recon, single, args.size, out_size)])
+    image = viz.to_rgb8(single["images"][0])
+
+    def hint_tile(title: str, sample: dict) -> viz.Tile:
+        hints = viz.colorize_hints(sample["hints"][0], lo, hi, radius=radius, background=image)
+        count = int((sample["hints"] > 0).sum())
+        return viz.Tile(f"{title}, {count} px ({UNIT})", viz.resized(hints, out_size), viz.Scale("depth", lo, hi))
+
+    hint_row = [
+        reference_tile(single, out_size),
+        hint_tile("SfM hints of 1 view", single),
+        hint_tile("mvg: of 5 views", aggregated),
+        hint_tile("fmvg: occlusion-filtered", filtered),
+    ]
+    labels = ["the reference view and its hints", f"{args.name}: guidance {args.guidance}, {args.size[0]}x{args.size[1]}"]
+    panel = viz.grid([hint_row, result_row(recon, single, args.size, out_size)], row_labels=labels)
     path = args.out / f"scan24_sfm_{args.name}.png"
     viz.save_png(path, panel)
     print(f"wrote {path}")
@@ -167,14 +185,6 @@ def main(argv: list[str] | None = None) -> int:
 def recon_dir(name: str) -> Path:
     """Where run ``name`` reconstructs (``guided``: the original folder)."""
     return RUNS / ("scan24-recon" if name == "guided" else f"scan24-recon-{name}")
-
-
-def cv2_resize(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    import cv2
-
-    if image.shape[:2] == tuple(size):
-        return image
-    return cv2.resize(image, size[::-1], interpolation=cv2.INTER_AREA)
 
 
 if __name__ == "__main__":

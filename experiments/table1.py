@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import sys
 
-from runner import RESULTS, Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
+from runner import RESULTS, Row, configure_logging, evaluate, experiment_parser, hololens_test, publish
 from runner import synth_data, synth_row, synth_test, train
 
 MODEL = "mvsnet"
@@ -79,12 +79,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.report_only:
         return report()
     root = synth_data()
-    _, test_root = hololens_parts(0.6)
     for key in args.rows:
         row, eval_extra = row_spec(key, args.iters, root)
         train(row)
         evaluate(row, synth_test(*eval_extra))
-        evaluate(row, hololens_test(test_root, *eval_extra))
+        evaluate(row, hololens_test(*eval_extra))
     return report()
 
 

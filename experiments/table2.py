@@ -35,7 +35,7 @@ import json
 import sys
 from collections.abc import Sequence
 
-from runner import RESULTS, Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
+from runner import HOLOLENS, RESULTS, Row, configure_logging, evaluate, experiment_parser, hololens, hololens_test, publish
 from runner import synth_data, synth_row, synth_test, train
 
 from mvg.baselines import interpolate_hints, prior_hints
@@ -71,13 +71,13 @@ def interpolation_row(name: str, data: DataConfig, fill: str = "interp") -> dict
     return result
 
 
-def interpolation_tests(test_root: str, guidance: str = "fmvg") -> dict[str, DataConfig]:
+def interpolation_tests(guidance: str = "fmvg") -> dict[str, DataConfig]:
     """The data of ``synth-test`` and ``hololens-test`` with ``guidance`` hints at 3 %, as ``mvg eval`` builds them."""
-    holo = {"keyframes": "keyframes.txt", "height": 128, "width": 192}
+    holo = {**hololens("test"), "height": 128, "width": 192}
     return {
         "synth-test": DataConfig(root=synth_data(), guidance=guidance, num_views=5, split="test", seed=0),
         "hololens-test": DataConfig(
-            root=test_root, layout="rgbd", guidance=guidance, num_views=4, seed=0, poses="world_from_cam", options=holo
+            root=str(HOLOLENS), layout="rgbd", guidance=guidance, num_views=4, seed=0, poses="world_from_cam", options=holo
         ),
     }
 
@@ -121,14 +121,13 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             parser.error(f"--rows: unknown rows {unknown}; expected some of {[row.name for row in selected]}")
         selected = [row for row in selected if row.name in args.rows]
-    _, test_root = hololens_parts(0.6)
     for row in selected:
         train(row)
         evaluate(row, synth_test())
-        evaluate(row, hololens_test(test_root))
+        evaluate(row, hololens_test())
     for fill in FILLS:
         for guidance in ("g", "mvg", "fmvg"):
-            for name, data in interpolation_tests(str(test_root), guidance).items():
+            for name, data in interpolation_tests(guidance).items():
                 interpolation_row(name, data, fill)
     return report(args.iters, args.longer)
 

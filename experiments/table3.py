@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 
-from runner import Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
+from runner import Row, configure_logging, evaluate, experiment_parser, hololens_test, publish
 from runner import synth_row, synth_test, train
 
 MODEL = "cas_mvsnet"
@@ -54,13 +54,12 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging()
     if args.report_only:
         return report()
-    _, test_root = hololens_parts(0.6)
     for key in args.rows:
         trained = row(key, args.iters)
         train(trained)
         if not args.train_only:
             evaluate(trained, synth_test())
-            evaluate(trained, hololens_test(test_root))
+            evaluate(trained, hololens_test())
     return report()
 
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import sys
 
 from runner import METRICS, REPO, RESULTS, Row, configure_logging, evaluate, experiment_parser, export_weights
-from runner import hololens_parts
+from runner import hololens_args
 from runner import hololens_test, markdown_table, mean_cloud_metrics, split_scenes, synth_data, synth_row, synth_test
 from runner import train, write_results_section
 
@@ -40,17 +40,15 @@ def base_name(model: str, guidance: str) -> str:
     return f"{SHARED_ROWS.get(model, 't4')}-{model}-{guidance}"
 
 
-def rows(model: str, guidances: list[str], iters: int, finetune_iters: int, finetune_root: str) -> list[Row]:
+def rows(model: str, guidances: list[str], iters: int, finetune_iters: int) -> list[Row]:
     out = []
     for guidance in guidances:
         base = synth_row(base_name(model, guidance), model, guidance, iters)
         tune = Row(
             f"t5b-{model}-{guidance}",
-            ("--model", model, "--guidance", guidance, "--data", finetune_root, "--layout", "rgbd",
-             "--poses", "world_from_cam", "--depth-scale", "1000", "--views", "4", "--density", "0.03",
-             "--lr", "1e-3", "--workers", "1", "--checkpoint-every", "100", "--log-every", "25",
-             "--set", "data.options.keyframes=keyframes.txt", "--set", "data.options.height=128",
-             "--set", "data.options.width=192"),
+            ("--model", model, "--guidance", guidance, *hololens_args("finetune", command="train"), "--views", "4",
+             "--density", "0.03", "--lr", "1e-3", "--workers", "1", "--checkpoint-every", "100", "--log-every", "25",
+             "--set", "data.options.height=128", "--set", "data.options.width=192"),
             finetune_iters,
             init=base.name,
         )  # fmt: skip
@@ -99,10 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging()
     if args.report_only:
         return report()
-    finetune_root, test_root = (str(p) for p in hololens_parts(0.6))
-    test = hololens_test(test_root)
+    test = hololens_test()
     for model in args.models:
-        for row in rows(model, args.guidance, args.iters, args.finetune_iters, finetune_root):
+        for row in rows(model, args.guidance, args.iters, args.finetune_iters):
             train(row)
             if args.train_only:
                 continue

@@ -38,7 +38,7 @@ Models (MVSNet, the protocol of ``runner.synth_row``, the same steps as Table 1)
   ``t6-mvsnet-fallback-noisy``, the fallback with the noisy model for the hinted samples.
 
 Each is tested on the synthetic test scenes with fmvg hints at densities 0, 0.5, 1, 3 and 10 %,
-with 1 % and 3 % relative noise, and with 5 % outliers (at 3 %). The goal (issue 8, item 5):
+with 1 % and 3 % relative noise, and with 5 % outliers (at 3 %). The goal:
 with no hints the robust model within 5 % of the unguided one, at 3 % at least as good as the
 fixed-density model.
 
@@ -52,7 +52,7 @@ import dataclasses
 import json
 import sys
 
-from runner import RESULTS, Row, configure_logging, evaluate, experiment_parser, hololens_parts, hololens_test, publish
+from runner import RESULTS, Row, configure_logging, evaluate, experiment_parser, hololens_test, publish
 from runner import synth_row, synth_test, train
 
 MODEL = "mvsnet"
@@ -195,7 +195,6 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging()
     if args.report_only:
         return report(*row_args)
-    _, test_root = hololens_parts(0.6)
     for row in rows(*row_args):
         train(row)
         for condition, extra in CONDITIONS.items():
@@ -204,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             evaluate(row, synth_test("--guidance", "fmvg", *extra, name=f"synth-{condition}"))
             if condition in HOLOLENS_CONDITIONS:
-                evaluate(row, hololens_test(test_root, "--guidance", "fmvg", *extra, name=f"hololens-{condition}"))
+                evaluate(row, hololens_test("--guidance", "fmvg", *extra, name=f"hololens-{condition}"))
     return report(*row_args)
 
 

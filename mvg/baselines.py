@@ -44,7 +44,7 @@ BASELINES: dict[str, str] = {
 }
 
 #: :func:`bilateral_fill`'s setting with an MVS network's depth as a further ``guide`` (the prior
-#: of the recommended model, ``HintBlend`` ``prior="bilateral_mvs"``; session 10): the guide's depth
+#: of the recommended model, ``HintBlend`` ``prior="bilateral_mvs"``): the guide's depth
 #: edges let the fill reach farther (``spatial`` 0.5), colours averaged over 5x5 pixels weigh less
 #: noisily than one pixel's, log-depth scale 0.07. Chosen on the first 8 HoloLens test keyframes
 #: (0.1 %, 0.5 %, 3 %, scan lines; ``err_rel_0.02_nonhint``) among spatial 0.3-0.6, colour

@@ -79,7 +79,7 @@ SURFACE_TEST: SurfaceSettings = {
 }
 
 #: :func:`bilateral_fill`'s defaults, chosen on the first 8 of the 25 HoloLens test keyframes
-#: (fmvg hints at 0.1 %, 0.5 %, 3 % and 3 % on scan lines; session 9, ``err_rel_0.02_nonhint``):
+#: (fmvg hints at 0.1 %, 0.5 %, 3 % and 3 % on scan lines, ``err_rel_0.02_nonhint``):
 #: ``spatial`` 0.3 suits sparse uniform hints best, 0.5 scan lines; colour 0.1-0.3 all within 1 %.
 #: ``guide_sigma`` applies only with a ``guide`` (see :data:`mvg.baselines.BILATERAL_MVS`).
 BILATERAL: FillSettings = {"neighbors": 12, "spatial": 0.4, "color": 0.15, "ridge": 1e-2, "color_window": 1, "guide_sigma": 0.07}

@@ -16,7 +16,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"
-SLOT = "Against interpolation and the upstream weights (this session)"
+SLOT = "Against interpolation and the upstream weights"
 
 
 @pytest.fixture(scope="module")
@@ -83,3 +83,20 @@ def test_write_results_section_routes_tables_to_their_pages(runner, tmp_path, mo
     text = (tmp_path / "docs" / "results" / "table3.md").read_text()
     assert text.startswith("# Results: Table 3\n") and text.endswith(f"## {title3}\n\nbody\n\n")
     assert summary_path.read_text() == after
+
+
+#: Words of working history, which the user-facing pages must not use.
+HISTORY = re.compile(r"\bsessions?\b|\bissue \d|\bitem \d", re.IGNORECASE)
+
+
+def test_the_pages_speak_of_results_not_of_working_history(runner):
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    for page in pages:
+        for lineno, line in enumerate(page.read_text().splitlines(), 1):
+            assert not HISTORY.search(line), f"{page.relative_to(ROOT)}:{lineno}: {line.strip()}"
+    # the texts the experiment scripts write into those pages, so that a re-run keeps them clean
+    import density_sweep
+    import pretrained
+
+    texts = [density_sweep.SECTION, density_sweep.FULL_SECTION, density_sweep.FINDINGS, pretrained.NOTE, *runner.RESULT_PAGES]
+    assert not [text for text in texts if HISTORY.search(text)]

@@ -6,7 +6,7 @@
     mvg sfm --colmap MODEL_DIR --images DIR --out SCENE [--max-image-size N]
 
 The scene is in the MVSNet layout (``images/``, ``cams/``, ``pair.txt``, ``hints/``,
-``image_names.txt``), ready for ``mvg reconstruct --scene SCENE --hints sfm``.
+``image_names.txt``), ready for ``mvg reconstruct --scene SCENE --hints sfm --out DIR``.
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ fraction of ``[depth_min, depth_max]``, which the range sigmoid hardly resolves.
 
 Train it with ``depth_loss="log_l1"`` (L1 on the log depth): with the default smooth L1 (nearly L2
 at metre-scale depths) the network drifts away from a prior that was already within 2 % at most
-pixels (docs/RESULTS.md, Table 2, session 5).
+pixels (docs/RESULTS.md, Table 2).
 
 **Guided convolution** (:class:`GuidedConv`, GuideNet's factorisation): the guidance features
 predict, per pixel, one ``K x K`` kernel per channel (a spatially-variant depthwise convolution,
