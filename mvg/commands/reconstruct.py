@@ -201,7 +201,9 @@ def save_predictions(prediction: ScenePrediction, out: Path, label: str) -> None
         conf = torch.from_numpy(view.confidence) if view.confidence is not None else torch.ones_like(depth)
         save_prediction(out.parent, out.name, name, depth, conf)
         lo, hi = prediction.depth_range[view_id]
-        picture = depth_panel(view.image, {label: view.depth}, depth_min=lo, depth_max=hi, gt=prediction.gt[view_id], hints=prediction.hints[view_id])
+        picture = depth_panel(
+            view.image, {label: view.depth}, depth_min=lo, depth_max=hi, gt=prediction.gt[view_id], hints=prediction.hints[view_id]
+        )
         save_png(out / "pictures" / f"{name}.png", picture)
 
 
@@ -279,7 +281,8 @@ def run(args: argparse.Namespace) -> int:
         pairs = fusion_pairs(dataset)
     out = args.out
     prediction = predict_scene(model, dataset, device=device, workers=args.workers, limit=args.limit)
-    save_predictions(prediction, out, describe(model, data) if source is None else f"{source.name}: {describe(model, data)}")
+    label = describe(model, data) if source is None else f"{source.name}: {describe(model, data)}"
+    save_predictions(prediction, out, label)
     cloud = fuse_depth_maps(prediction.views, {ref: pairs[ref] for ref in prediction.views if ref in pairs}, fusion)
     write_ply(out / "fused.ply", cloud.points, cloud.colors)
     print(f"{out / 'fused.ply'}: {len(cloud)} points from {len(prediction.views)} views")
