@@ -92,7 +92,7 @@ def _data_overrides(args: argparse.Namespace, **extra) -> dict:
     from mvg.config import parse_assignment
 
     options = dict(parse_assignment(text) for text in args.data_option)
-    if getattr(args, "frames", None) is not None:
+    if args.frames is not None:
         options["frames"] = args.frames
     return {
         "guidance": args.guidance,
