@@ -1,4 +1,5 @@
-"""Models assembled from trained checkpoints: a fallback of two networks, a blend around one.
+"""Models assembled from trained checkpoints: a fallback of two networks, a blend or a pipeline
+around one.
 
 The composite models themselves (:class:`mvg.models.fallback.HintFallback`,
 :class:`mvg.models.blend.HintBlend`) are built from their configs like any network; this module
@@ -16,6 +17,7 @@ from mvg.checkpoint import load_checkpoint, restore_model
 from mvg.models.base import MVSModel
 from mvg.models.blend import HintBlend
 from mvg.models.fallback import HintFallback
+from mvg.models.pipeline import HintPipeline
 
 
 def wrapper_run_config(
@@ -75,10 +77,21 @@ def blend_run_config(network_run: Mapping[str, Any] | None, model: HintBlend, ou
     return wrapper_run_config(network_run, model, out, freeze=["network"])
 
 
+def pipeline_from_checkpoint(path: str | Path, **options: Any) -> tuple[HintPipeline, dict[str, Any]]:
+    """A :class:`mvg.models.pipeline.HintPipeline` around the network of checkpoint ``path`` (its
+    weights loaded, the chooser fresh), and that checkpoint. ``options``: other
+    ``HintPipeline.Config`` fields."""
+    ckpt = load_checkpoint(path)
+    model = HintPipeline(HintPipeline.Config(network=ckpt["model"], **options))
+    restore_model(model.network, ckpt, path=path)
+    return model, ckpt
+
+
 __all__ = [
     "blend_from_checkpoint",
     "blend_run_config",
     "fallback_from_checkpoints",
     "fallback_run_config",
+    "pipeline_from_checkpoint",
     "wrapper_run_config",
 ]

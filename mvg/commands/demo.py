@@ -148,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     models = {name: load_model(path, device) for name, path in ckpts.items()}
     guided_model, guided_ckpt = models["fmvg"]
-    base = getattr(guided_model, "network", guided_model)  # a blend: the network inside
+    base = getattr(guided_model, "network", guided_model)  # a blend or a pipeline: the network inside
     base = getattr(base, "guided_net", base)  # a fallback: its guided network
     if not guided_model.guided or models["none"][0].guided or models["none"][0].name != base.name:
         log.warning("the demo checkpoints are not an unguided/guided pair of one network")

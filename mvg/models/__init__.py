@@ -13,6 +13,7 @@ from mvg.models.base import MVSModel, check_batch
 from mvg.models.blend import HintBlend
 from mvg.models.fallback import HintFallback
 from mvg.models.networks import NETWORKS, build_from, build_from_spec, lookup
+from mvg.models.pipeline import HintPipeline
 from mvg.modulation import GuidanceConfig
 
 #: name -> model class: the networks, and the models composed of trained networks.
@@ -20,6 +21,7 @@ MODELS: dict[str, type[MVSModel]] = {
     **NETWORKS,
     "fallback": HintFallback,  # a guided network, an unguided one for the samples without hints
     "hint_blend": HintBlend,  # a network blended per pixel with a dense fill of its hints
+    "hint_pipeline": HintPipeline,  # clean hints, match, fill, choose per pixel (the recommended model)
 }
 
 
