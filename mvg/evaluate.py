@@ -141,6 +141,55 @@ def depth_metrics(
     return out
 
 
+#: Names of the confidence metrics: ``err_rel_0.02`` of the non-hint valid-GT pixels in the more
+#: confident half of an image, and in the less confident half (:func:`confidence_halves`).
+CONFIDENCE_HALVES: tuple[str, ...] = ("err_rel_0.02_confident", "err_rel_0.02_unconfident")
+
+
+def confidence_halves(
+    pred: torch.Tensor | np.ndarray,
+    confidence: torch.Tensor | np.ndarray,
+    gt: torch.Tensor | np.ndarray,
+    hints: torch.Tensor | np.ndarray | None = None,
+) -> dict[str, float]:
+    """Whether a confidence ranks the errors: ``err_rel_0.02`` of the more confident half of one
+    image's non-hint valid-GT pixels, and of the other half (:data:`CONFIDENCE_HALVES`).
+
+    The pixels are ordered by ``confidence`` (ties in pixel order); with an odd count the middle
+    pixel goes to the less confident half. A confidence that ranks errors well gives the confident
+    half a small fraction of the other's error.
+
+    Args:
+        pred, confidence, gt: ``[H, W]``; hints: ``[H, W]`` (``> 0`` = hint) or None.
+
+    Returns:
+        Both names, or ``{}`` when fewer than 2 pixels are valid.
+    """
+    pred_t, conf_t, gt_t = _as_tensor(pred, "pred"), _as_tensor(confidence, "confidence"), _as_tensor(gt, "gt")
+    if pred_t.dim() != 2 or pred_t.shape != gt_t.shape or conf_t.shape != gt_t.shape:
+        raise ValueError(
+            f"pred/confidence/gt: expected [H, W] maps of one shape, got {list(pred_t.shape)}, "
+            f"{list(conf_t.shape)} and {list(gt_t.shape)}"
+        )
+    dtype = torch.promote_types(torch.promote_types(pred_t.dtype, gt_t.dtype), torch.float32)
+    pred_t, gt_t = pred_t.to(dtype), gt_t.to(dtype)
+    valid = torch.isfinite(gt_t) & (gt_t > 0)
+    if hints is not None:
+        hints_t = _as_tensor(hints, "hints")
+        valid &= ~(torch.isfinite(hints_t) & (hints_t > 0))
+    count = int(valid.sum())
+    if count < 2:
+        return {}
+    pred_v = pred_t[valid]
+    pred_v = torch.where(torch.isfinite(pred_v), pred_v, torch.zeros_like(pred_v))
+    wrong = ((pred_v - gt_t[valid]).abs() > 0.02 * gt_t[valid]).to(dtype)
+    conf_v = conf_t.to(torch.float64)[valid]
+    conf_v = torch.where(torch.isfinite(conf_v), conf_v, torch.full_like(conf_v, -math.inf))
+    order = torch.sort(conf_v, descending=True, stable=True).indices
+    half = count // 2
+    return {CONFIDENCE_HALVES[0]: float(wrong[order[:half]].mean()), CONFIDENCE_HALVES[1]: float(wrong[order[half:]].mean())}
+
+
 class DepthMetrics:
     """Per-image averaging of :func:`depth_metrics` over a dataset.
 
@@ -159,21 +208,31 @@ class DepthMetrics:
         pred: torch.Tensor | np.ndarray,
         gt: torch.Tensor | np.ndarray,
         hints: torch.Tensor | np.ndarray | None = None,
+        confidence: torch.Tensor | np.ndarray | None = None,
     ) -> list[dict[str, float]]:
-        """Add a batch ``[B, H, W]`` (or one image ``[H, W]``); return the per-image metrics."""
+        """Add a batch ``[B, H, W]`` (or one image ``[H, W]``); return the per-image metrics.
+
+        With ``confidence`` (same shape) the :data:`CONFIDENCE_HALVES` are added too."""
         pred_t = _as_tensor(pred, "pred")
         gt_t = _as_tensor(gt, "gt")
         hints_t = None if hints is None else _as_tensor(hints, "hints")
+        conf_t = None if confidence is None else _as_tensor(confidence, "confidence")
         if pred_t.dim() == 2:
             pred_t, gt_t = pred_t[None], gt_t[None]
             hints_t = None if hints_t is None else hints_t[None]
+            conf_t = None if conf_t is None else conf_t[None]
         if pred_t.dim() != 3 or pred_t.shape != gt_t.shape:
             raise ValueError(f"pred/gt: expected [B, H, W] of one shape, got {list(pred_t.shape)} and {list(gt_t.shape)}")
         if hints_t is not None and hints_t.shape != gt_t.shape:
             raise ValueError(f"hints: expected shape {list(gt_t.shape)}, got {list(hints_t.shape)}")
+        if conf_t is not None and conf_t.shape != gt_t.shape:
+            raise ValueError(f"confidence: expected shape {list(gt_t.shape)}, got {list(conf_t.shape)}")
         per_image = []
         for b in range(pred_t.shape[0]):
-            metrics = depth_metrics(pred_t[b], gt_t[b], None if hints_t is None else hints_t[b])
+            hints_b = None if hints_t is None else hints_t[b]
+            metrics = depth_metrics(pred_t[b], gt_t[b], hints_b)
+            if metrics and conf_t is not None:
+                metrics.update(confidence_halves(pred_t[b], conf_t[b], gt_t[b], hints_b))
             if not metrics:
                 log.warning("an image without valid ground truth was skipped")
             else:
@@ -195,6 +254,9 @@ class DepthMetrics:
                 key = name + suffix
                 count = self._counts.get(key, 0)
                 out[key] = self._sums[key] / count if count else math.nan
+        for key in CONFIDENCE_HALVES:
+            if self._counts.get(key):
+                out[key] = self._sums[key] / self._counts[key]
         out["images"] = self.images
         return out
 
@@ -209,6 +271,9 @@ def format_table(metrics: Mapping[str, float], *, title: str | None = None) -> s
             value = metrics.get(key, math.nan)
             row += f"{value:>12.4f}"
         lines.append(row)
+    for name in CONFIDENCE_HALVES:
+        if name in metrics:
+            lines.append(f"{name:<26}{metrics[name]:>12.4f}  (non-hint pixels, half of each image by confidence)")
     lines.append(f"{'images':<14}{int(metrics.get('images', 0)):>12d}")
     return "\n".join(lines)
 
@@ -299,7 +364,7 @@ def evaluate(
         depth = outputs["depth"]
         if depth.shape != gt.shape:
             raise ValueError(f"model output depth {list(depth.shape)} does not match the GT {list(gt.shape)}")
-        metrics.update(depth, gt, hints)
+        metrics.update(depth, gt, hints, outputs["confidence"])
         if save_dir is not None:
             for b in range(depth.shape[0]):
                 save_prediction(
@@ -359,11 +424,13 @@ def data_config_for_baseline(baseline: str, root: str | Path, **overrides: Any) 
 
 __all__ = [
     "ABS_THRESHOLDS",
+    "CONFIDENCE_HALVES",
     "METRIC_NAMES",
     "NONHINT_SUFFIX",
     "REL_THRESHOLDS",
     "DepthMetrics",
     "data_config_for_baseline",
+    "confidence_halves",
     "data_config_for_checkpoint",
     "depth_metrics",
     "evaluate",

@@ -20,6 +20,8 @@ SPEC_KEYS = {
     )),
     "images",
 }  # fmt: skip
+#: ``mvg eval --json`` adds the confidence halves (mvg.evaluate.CONFIDENCE_HALVES).
+EVAL_KEYS = SPEC_KEYS | {"err_rel_0.02_confident", "err_rel_0.02_unconfident"}
 
 
 def _train_args(scene: Path, out: Path, config: Path, *extra: str) -> list[str]:
@@ -82,7 +84,7 @@ def test_eval_json_matches_an_independent_computation(workspace, tmp_path, capsy
     table = capsys.readouterr().out
     assert "err_abs_1" in table and "non-hint" in table
     metrics = json.loads(out_json.read_text())
-    assert set(metrics) == SPEC_KEYS
+    assert set(metrics) == EVAL_KEYS
     assert metrics["images"] == VIEWS
     scene = workspace["scene"]
     per_image = {"err_abs_1": [], "err_rel_0.05": [], "mae": []}
@@ -96,7 +98,7 @@ def test_eval_json_matches_an_independent_computation(workspace, tmp_path, capsy
         per_image["mae"].append(err.mean())
     for key, values in per_image.items():
         assert metrics[key] == pytest.approx(np.mean(values), rel=1e-5, abs=1e-7), key
-    assert all(0 <= metrics[k] <= 1 for k in SPEC_KEYS if k.startswith("err_"))
+    assert all(0 <= metrics[k] <= 1 for k in EVAL_KEYS if k.startswith("err_"))
 
 
 def test_reconstruct_writes_depths_and_the_fused_cloud(workspace, tmp_path):

@@ -196,3 +196,47 @@ def test_pointcloud_bad_input():
         in_bbox(PRED_CLOUD, [1, 1, 1], [0, 0, 0])
     with pytest.raises(ValueError, match="non-finite"):
         accuracy_completeness(np.array([[np.nan, 0, 0]]), REF_CLOUD)
+
+
+def test_confidence_halves_split_each_image_by_confidence() -> None:
+    from mvg.evaluate import CONFIDENCE_HALVES, confidence_halves
+
+    gt = torch.ones(2, 3)
+    pred = torch.tensor([[1.0, 1.5, 1.0], [1.5, 1.0, 1.5]])  # wrong at 3 of 6 pixels
+    confidence = torch.tensor([[0.9, 0.1, 0.8], [0.2, 0.7, 0.3]])  # the right ones most confident
+    got = confidence_halves(pred, confidence, gt)
+    assert got == {CONFIDENCE_HALVES[0]: 0.0, CONFIDENCE_HALVES[1]: 1.0}
+    assert confidence_halves(pred, -confidence, gt) == {CONFIDENCE_HALVES[0]: 1.0, CONFIDENCE_HALVES[1]: 0.0}
+    # hint pixels are left out: the most confident right pixel is a hint, leaving 5 pixels (the
+    # odd one goes to the less confident half): 2 right ones confident, 3 wrong ones not
+    hints = torch.zeros(2, 3)
+    hints[0, 0] = 1.0
+    got = confidence_halves(pred, confidence, gt, hints)
+    assert got[CONFIDENCE_HALVES[0]] == 0.0 and got[CONFIDENCE_HALVES[1]] == pytest.approx(1.0)
+    # ties keep pixel order (right, wrong, right | wrong, right, wrong); a NaN confidence ranks last
+    nan_first = confidence.clone()
+    nan_first[0, 0] = math.nan
+    assert confidence_halves(pred, nan_first, gt)[CONFIDENCE_HALVES[1]] == pytest.approx(2 / 3)
+    flat = confidence_halves(pred, torch.zeros(2, 3), gt)
+    assert flat == {CONFIDENCE_HALVES[0]: pytest.approx(1 / 3), CONFIDENCE_HALVES[1]: pytest.approx(2 / 3)}
+    assert confidence_halves(pred[:1, :1], confidence[:1, :1], gt[:1, :1]) == {}
+    with pytest.raises(ValueError, match="confidence"):
+        confidence_halves(pred, confidence[:1], gt)
+
+
+def test_depth_metrics_average_the_halves_when_given_a_confidence() -> None:
+    from mvg.evaluate import CONFIDENCE_HALVES, DepthMetrics, format_table
+
+    acc = DepthMetrics()
+    gt = torch.ones(2, 2, 2)
+    pred = torch.tensor([[[1.0, 2.0], [1.0, 2.0]], [[1.0, 1.0], [1.0, 2.0]]])
+    confidence = torch.tensor([[[1.0, 0.0], [1.0, 0.0]], [[0.0, 1.0], [0.5, 0.7]]])
+    acc.update(pred, gt, None, confidence)
+    out = acc.compute()
+    # image 1: confident (1, 1) right, others wrong -> 0, 1; image 2: confident = pixels 1 (1.0)
+    # and 3 (0.7, wrong) -> 0.5; others 0.0 and 0.5 right -> 0
+    assert out[CONFIDENCE_HALVES[0]] == pytest.approx(0.25) and out[CONFIDENCE_HALVES[1]] == pytest.approx(0.5)
+    assert CONFIDENCE_HALVES[0] in format_table(out)
+    plain = DepthMetrics()
+    plain.update(pred, gt)
+    assert CONFIDENCE_HALVES[0] not in plain.compute()
