@@ -23,7 +23,7 @@ from mvg.models import build_model, model_from_config
 from mvg.models.blend import HintBlend, hint_density, window_fraction
 from mvg.models.fallback import select_samples
 from mvg.fills import plane_fill
-from test_models_variance import build, make_batch, with_hints
+from test_models_variance import build, make_batch, with_hints, wrapped
 from test_train import TINY_OPTIONS, make_tiny_scene, tiny_config
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -32,9 +32,7 @@ OPTIONS = {"feature_base_channels": 4, "reg_base_channels": 4}
 
 
 def _blend(network: torch.nn.Module, **options) -> HintBlend:
-    model = model_from_config({"name": "hint_blend", "guided": True, "config": {"network": network.config_dict(), **options}})
-    model.network.load_state_dict(network.state_dict())
-    return model.eval()
+    return wrapped("hint_blend", network, **options)
 
 
 def _mixed_batch() -> dict:

@@ -165,6 +165,13 @@ def build(name: str, seed: int = 0, **kwargs: Any):
         return build_model(name, **kwargs)
 
 
+def wrapped(name: str, network: torch.nn.Module, **options: Any):
+    """The composite model ``name`` (a blend, a pipeline) around ``network``, its weights copied, in eval mode."""
+    model = model_from_config({"name": name, "guided": True, "config": {"network": network.config_dict(), **options}})
+    model.network.load_state_dict(network.state_dict())
+    return model.eval()
+
+
 def without_hints(batch: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in batch.items() if k != "hints"}
 

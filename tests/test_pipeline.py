@@ -19,7 +19,7 @@ import torch.nn.functional as F
 
 from mvg.checkpoint import load_model, save_checkpoint
 from mvg.fills import fill_hints, reject_outliers
-from mvg.models import build_model, model_from_config
+from mvg.models import build_model
 from mvg.models.pipeline import (
     CANDIDATES,
     FEATURES,
@@ -31,7 +31,7 @@ from mvg.models.pipeline import (
     chooser_loss,
     right_labels,
 )
-from test_models_variance import build, make_batch, with_hints, without_hints
+from test_models_variance import build, make_batch, with_hints, without_hints, wrapped
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -39,9 +39,7 @@ OPTIONS = {"feature_base_channels": 4, "reg_base_channels": 4}
 
 
 def _pipeline(network: torch.nn.Module, **options) -> HintPipeline:
-    model = model_from_config({"name": "hint_pipeline", "guided": True, "config": {"network": network.config_dict(), **options}})
-    model.network.load_state_dict(network.state_dict())
-    return model.eval()
+    return wrapped("hint_pipeline", network, **options)
 
 
 def _biased(model: HintPipeline, network_logit: float, fill_logit: float) -> HintPipeline:

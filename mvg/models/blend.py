@@ -47,7 +47,7 @@ from mvg.models.base import MVSModel, check_batch
 from mvg.models.common import masked_log_l1
 from mvg.models.fallback import HintFallback
 from mvg.models.layers import ConvBnReLU
-from mvg.models.networks import NETWORKS, build_from_spec
+from mvg.models.networks import NETWORKS, wrap_network
 from mvg.modulation import GuidanceConfig
 
 #: The fills of :data:`mvg.fills.FILLS` that :attr:`HintBlend.Config.prior` takes.
@@ -205,12 +205,8 @@ class HintBlend(MVSModel):
             object.__setattr__(self, "network", dict(self.network))
 
     def __init__(self, config: Config, *, guided: bool = True, guidance: GuidanceConfig | None = None) -> None:
-        if not guided:
-            raise ValueError("hint_blend: is a guided model (build it with guided=True)")
         super().__init__(config, guided=True)
-        assert config.network is not None  # Config checks it
-        self.network = build_from_spec(_INNER, config.network)
-        self.config = dataclasses.replace(config, network=self.network.config_dict())
+        self.network = wrap_network(self, _INNER, guided)
         self.guidance = self.network.guidance  # the hints' modulation is the network's own
         self.head = BlendHead(_FEATURES, config.width, config.blend_bias, config.levels)
 

@@ -64,4 +64,16 @@ def build_from_spec(classes: Mapping[str, type[MVSModel]], spec: Mapping[str, An
     )
 
 
-__all__ = ["NETWORKS", "build_from", "build_from_spec", "lookup"]
+def wrap_network(model: MVSModel, classes: Mapping[str, type[MVSModel]], guided: bool) -> MVSModel:
+    """The inner network of a model that wraps one (``model.config.network``, a spec of
+    ``classes``), built; ``model.config`` then stores its spec with every field (an older
+    checkpoint's spec may lack newer defaulted ones). ``guided``: what the wrapper was asked to be
+    (a wrapper reads the hints, so False is an error)."""
+    if not guided:
+        raise ValueError(f"{model.name}: is a guided model (build it with guided=True)")
+    network = build_from_spec(classes, model.config.network)
+    model.config = dataclasses.replace(model.config, network=network.config_dict())
+    return network
+
+
+__all__ = ["NETWORKS", "build_from", "build_from_spec", "lookup", "wrap_network"]

@@ -41,7 +41,7 @@ from torch import nn
 
 from mvg.fills import FILLS, fill_hints, reject_outliers
 from mvg.models.base import MVSModel, check_batch
-from mvg.models.networks import NETWORKS, build_from_spec
+from mvg.models.networks import NETWORKS, wrap_network
 from mvg.modulation import GuidanceConfig
 
 #: The candidates the chooser picks from, in the order of its outputs.
@@ -197,6 +197,9 @@ class Chooser(nn.Module):
     The features are standardised by the stored ``feature_mean``/``feature_std`` (set from the
     training pixels by :meth:`set_standardisation`)."""
 
+    feature_mean: torch.Tensor
+    feature_std: torch.Tensor
+
     def __init__(self, features: int, candidates: int, hidden: int) -> None:
         super().__init__()
         self.register_buffer("feature_mean", torch.zeros(features))
@@ -266,12 +269,8 @@ class HintPipeline(MVSModel):
             object.__setattr__(self, "candidates", [c for c in CANDIDATES if c in candidates])
 
     def __init__(self, config: Config, *, guided: bool = True, guidance: GuidanceConfig | None = None) -> None:
-        if not guided:
-            raise ValueError("hint_pipeline: is a guided model (build it with guided=True)")
         super().__init__(config, guided=True)
-        assert config.network is not None  # Config checks it
-        self.network = build_from_spec(NETWORKS, config.network)
-        self.config = dataclasses.replace(config, network=self.network.config_dict())
+        self.network = wrap_network(self, NETWORKS, guided)
         self.guidance = self.network.guidance or GuidanceConfig()
         self.chooser = Chooser(len(FEATURES), len(CANDIDATES), config.hidden)
 
