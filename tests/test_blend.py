@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from mvg.checkpoint import load_checkpoint, load_model, save_checkpoint
 from mvg.cli import main
 from mvg.config import from_dict, to_dict
-from mvg.models import build_model, model_from_config
+from mvg.models import build_model
 from mvg.models.blend import HintBlend, hint_density, window_fraction
 from mvg.models.fallback import select_samples
 from mvg.fills import plane_fill
