@@ -42,12 +42,12 @@ def _pipeline(network: torch.nn.Module, **options) -> HintPipeline:
     return wrapped("hint_pipeline", network, **options)
 
 
-def _biased(model: HintPipeline, network_logit: float, fill_logit: float) -> HintPipeline:
-    """``model`` with a chooser that outputs these two logits at every pixel."""
+def _biased(model: HintPipeline, network_logit: float, fill_logit: float, raw_fill_logit: float = -8.0) -> HintPipeline:
+    """``model`` with a chooser that outputs these logits (one per candidate) at every pixel."""
     last = model.chooser.layers[-1]
     with torch.no_grad():
         last.weight.zero_()
-        last.bias.copy_(torch.tensor([network_logit, fill_logit]))
+        last.bias.copy_(torch.tensor([network_logit, fill_logit, raw_fill_logit]))
     return model
 
 
@@ -127,6 +127,23 @@ def test_features_without_hints_are_neutral() -> None:
             assert torch.all(_channel(features, name) == 0.0), name
 
 
+def test_features_show_where_the_clean_up_dropped_hints() -> None:
+    image, hints, net, conf, fill = _scene(1.0)
+    raw = hints.clone()
+    raw[0, 0, 20, 24] = 9.0  # an outlier, dropped: the cleaned hints lack it
+    hints[0, 0, 20, 24] = 0.0
+    raw_fill = fill.clone()
+    raw_fill[0, 18:23, 22:27] = 2.0 * math.exp(0.05)
+    features = choice_features(image, hints, net, conf, fill, raw, raw_fill)
+    # one dropped hint in the 15x15 window around it; none 8 pixels further than the window reaches
+    assert float(_channel(features, "dropped_15")[0, 20, 24]) == pytest.approx(math.log1p(1000 / 225) / 7, rel=1e-5)
+    assert float(_channel(features, "dropped_15")[0, 20, 24 + 16]) == 0.0
+    assert float(_channel(features, "fill_vs_raw_fill")[0, 20, 24]) == pytest.approx(-0.5, rel=1e-5)
+    assert float(_channel(features, "fill_vs_raw_fill")[0, 0, 0]) == 0.0
+    same = choice_features(image, hints, net, conf, fill)  # nothing dropped: raw = cleaned
+    assert torch.all(_channel(same, "dropped_15") == 0.0) and torch.all(_channel(same, "fill_vs_raw_fill") == 0.0)
+
+
 def test_features_check_their_shapes() -> None:
     image, hints, net, conf, fill = _scene()
     with pytest.raises(ValueError, match=r"hints: expected \[1, 1, 40, 48\]"):
@@ -135,15 +152,23 @@ def test_features_check_their_shapes() -> None:
         choice_features(image, hints, net, conf, fill[None])
 
 
-@pytest.mark.parametrize("choose", ["network", "fill"])
+@pytest.mark.parametrize("choose", ["network", "fill", "raw fill"])
 def test_a_biased_chooser_outputs_its_candidate(batch: dict, network, choose: str) -> None:
-    logits = (4.0, -4.0) if choose == "network" else (-4.0, 4.0)
+    logits = [4.0 if c == choose else -4.0 for c in CANDIDATES]
     model = _biased(_pipeline(network), *logits)
+    raw = batch["hints"].clone()
+    ys, xs = (raw[0, 0] > 0).nonzero()[0]
+    raw[0, 0, ys, xs] *= 5.0  # one outlier in the first sample, so the two fills differ there
+    batch = with_hints(batch, raw)
     with torch.no_grad():
         out = model(batch)
         net = network(batch)
-    fill, _ = fill_hints("bilateral", reject_outliers(batch["hints"]), images=batch["images"][:, 0])
-    expected = net["depth"] if choose == "network" else fill[:, 0]
+    cleaned = reject_outliers(raw)
+    assert cleaned[0, 0, ys, xs] == 0
+    fill, _ = fill_hints("bilateral", cleaned, images=batch["images"][:, 0])
+    raw_fill, _ = fill_hints("bilateral", raw, images=batch["images"][:, 0])
+    raw_fill = torch.where(((raw > 0) & ~(cleaned > 0)).flatten(1).any(1).view(-1, 1, 1, 1), raw_fill, fill)
+    expected = {"network": net["depth"], "fill": fill[:, 0], "raw fill": raw_fill[:, 0]}[choose]
     torch.testing.assert_close(out["depth"], expected)
     torch.testing.assert_close(out["confidence"], torch.full_like(out["depth"], torch.sigmoid(torch.tensor(4.0)).item()))
     assert torch.all(out["choice"] == CANDIDATES.index(choose))
@@ -151,7 +176,7 @@ def test_a_biased_chooser_outputs_its_candidate(batch: dict, network, choose: st
 
 
 def test_without_hints_it_is_the_network(batch: dict, network) -> None:
-    model = _biased(_pipeline(network), -4.0, 4.0)  # prefers the fill, which does not exist here
+    model = _biased(_pipeline(network), -4.0, 4.0, 4.0)  # prefers the fills, which do not exist here
     with torch.no_grad():
         net = network(batch)["depth"]
         for inputs in (without_hints(batch), with_hints(batch, torch.zeros_like(batch["hints"]))):
@@ -174,7 +199,7 @@ def test_one_sample_without_hints_in_a_batch(batch: dict, network) -> None:
 
 @pytest.mark.parametrize("candidates", [["fill"], ["network"]])
 def test_ablations_output_one_candidate(batch: dict, network, candidates: list[str]) -> None:
-    model = _biased(_pipeline(network, candidates=candidates), 4.0 if candidates == ["fill"] else -4.0, 0.0)
+    model = _biased(_pipeline(network, candidates=candidates), 4.0 if candidates == ["fill"] else -4.0, 0.0, 6.0)
     with torch.no_grad():
         out = model(batch)
         net = network(batch)["depth"]
@@ -191,11 +216,11 @@ def test_forward_is_finish_after_match(batch: dict, network) -> None:
     with torch.no_grad():
         whole = model(batch)
         parts = model.finish(batch, model.match(batch))
-    for key in ("depth", "confidence", "choice", "fill"):
+    for key in ("depth", "confidence", "choice", "fill", "raw_fill"):
         assert torch.equal(whole[key], parts[key]), key
 
 
-def test_outlier_hints_reach_neither_the_fill_nor_the_features(batch: dict, network) -> None:
+def test_outlier_hints_reach_the_cleaned_fill_not(batch: dict, network) -> None:
     model = _pipeline(network)
     hints = batch["hints"].clone()
     ys, xs = (hints[0, 0] > 0).nonzero()[0]
@@ -206,13 +231,16 @@ def test_outlier_hints_reach_neither_the_fill_nor_the_features(batch: dict, netw
         out = model(with_hints(batch, hints))
     fill, _ = fill_hints("bilateral", cleaned, images=batch["images"][:, 0])
     torch.testing.assert_close(out["fill"], fill[:, 0])
+    raw_fill, _ = fill_hints("bilateral", hints, images=batch["images"][:, 0])
+    torch.testing.assert_close(out["raw_fill"][0], raw_fill[0, 0])  # the sample with the outlier
+    torch.testing.assert_close(out["raw_fill"][1], out["fill"][1])  # nothing dropped: the same fill
 
 
 def test_loss_is_the_binary_cross_entropy_by_hand() -> None:
     gt = torch.tensor([[[1.0, 2.0]]])
     network = torch.tensor([[[1.01, 2.5]]])  # right, wrong
     fill = torch.tensor([[[0.9, 2.02]]])  # wrong, right
-    logits = torch.tensor([[[[2.0, -1.0]], [[0.5, 3.0]]]])  # [1, 2, 1, 2]
+    logits = torch.tensor([[[[2.0, -1.0]], [[0.5, 3.0]]]])  # [1, 2, 1, 2]: two candidates
     labels = right_labels([network, fill], gt)
     assert labels.tolist() == [[[[1.0, 0.0]], [[0.0, 1.0]]]]
     mask = torch.ones(1, 1, 2, dtype=torch.bool)

@@ -8,14 +8,17 @@ weighted by colour similarity) is right near hints and on smooth surfaces, and w
 every hint and across depth edges. :class:`HintPipeline` runs both and chooses per pixel:
 
 1. **clean hints** (:func:`mvg.fills.reject_outliers`): drop hints that disagree with their
-   neighbours, so sensor outliers reach neither the fill nor the choice;
+   neighbours, so sensor outliers do not spread through the fill;
 2. **match**: the network on the batch (with the cleaned hints if it is a guided network);
-3. **fill**: the cleaned hints filled densely (``fill``);
+3. **fill**: the cleaned hints filled densely (``fill``), and where the clean-up dropped any, the
+   hints as they came too (``raw fill``): near a dropped hint one of the two is right, and which
+   one depends on whether it was an outlier or a true depth the clean-up mistook for one;
 4. **choose**: a small per-pixel classifier (:class:`Chooser`) reads features that say where
    each candidate can be trusted (:func:`choice_features`): the network's own confidence, how
    well the network agrees with the hints around the pixel and over the whole image (the hints,
    present at every density above 0, show where the matching fails), how far the pixel is from
-   its hints, how much the hints vary there, image texture and depth edges. It predicts, for each
+   its hints, how much the hints vary there, image texture, depth edges, where hints were dropped
+   and how far that moved the fill. It predicts, for each
    candidate, the probability that its depth is within 2 % of the truth; the pipeline outputs the
    candidate with the higher probability and that probability as its confidence.
 
@@ -45,7 +48,7 @@ from mvg.models.networks import NETWORKS, wrap_network
 from mvg.modulation import GuidanceConfig
 
 #: The candidates the chooser picks from, in the order of its outputs.
-CANDIDATES: tuple[str, ...] = ("network", "fill")
+CANDIDATES: tuple[str, ...] = ("network", "fill", "raw fill")
 #: Relative error under which a candidate's depth counts as right (the ``err_rel_0.02`` metric).
 RIGHT_WITHIN = 0.02
 #: Windows (pixels, odd) of the local hint features.
@@ -66,6 +69,8 @@ FEATURES: tuple[str, ...] = (
     "network_edge",
     "fill_edge",
     "has_hints",
+    *(f"dropped_{w}" for w in WINDOWS[:-1]),
+    "fill_vs_raw_fill",
 )
 
 
@@ -119,6 +124,8 @@ def choice_features(
     network_depth: torch.Tensor,
     network_confidence: torch.Tensor,
     fill_depth: torch.Tensor,
+    raw_hints: torch.Tensor | None = None,
+    raw_fill_depth: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The chooser's input, one channel per name of :data:`FEATURES`, each about 0-1 in scale.
 
@@ -127,6 +134,8 @@ def choice_features(
         hints: ``[B, 1, H, W]`` cleaned hints (0 = none).
         network_depth, network_confidence: ``[B, H, W]`` the network's outputs.
         fill_depth: ``[B, H, W]`` the fill of ``hints`` (any positive value where a sample has none).
+        raw_hints, raw_fill_depth: the hints before the clean-up ``[B, 1, H, W]`` and their fill
+            ``[B, H, W]`` (None: the same as ``hints`` and ``fill_depth``, nothing was dropped).
 
     Returns:
         ``[B, len(FEATURES), H, W]`` in ``network_depth``'s dtype.
@@ -138,6 +147,8 @@ def choice_features(
         ("hints", hints, (b, 1, height, width)),
         ("network_confidence", network_confidence, (b, height, width)),
         ("fill_depth", fill_depth, (b, height, width)),
+        ("raw_hints", hints if raw_hints is None else raw_hints, (b, 1, height, width)),
+        ("raw_fill_depth", fill_depth if raw_fill_depth is None else raw_fill_depth, (b, height, width)),
     ):
         if tuple(value.shape) != shape:
             raise ValueError(f"{name}: expected {list(shape)}, got {list(value.shape)}")
@@ -167,18 +178,21 @@ def choice_features(
         image_agree,
         (1.0 + torch.log10(count / (height * width) + 1e-6) / 6.0).expand(b, 1, height, width) * has,
     ]
-    densities, agreements, offsets, spreads = [], [], [], []
+    dropped = torch.zeros_like(valid) if raw_hints is None else ((raw_hints > 0).to(dtype) - valid).clamp_min(0.0)
+    # one box sum per window for every windowed quantity (channels are summed independently)
+    windowed = torch.cat([valid, agree, hint_gap.clamp(-0.3, 0.3), centred, centred * centred, dropped], dim=1)
+    densities, agreements, offsets, spreads, drops = [], [], [], [], []
     for window in WINDOWS:
-        n = box_sum(valid, window)
+        n, agreeing, offset, first, second, dropped_sum = box_sum(windowed, window).split(1, dim=1)
         area = box_area(height, width, window, valid)
         densities.append(torch.log1p(1000.0 * n / area) / 7.0)
         # Shrunk towards the image's own value where a window holds few hints.
-        agreements.append((box_sum(agree, window) + image_agree) / (n + 1.0))
-        offsets.append((3.0 * box_sum(hint_gap.clamp(-0.3, 0.3), window) / (n + 1.0)).clamp(-1.0, 1.0))
-        mean = box_sum(centred, window) / n.clamp_min(1.0)
-        second = box_sum(centred * centred, window) / n.clamp_min(1.0)
-        spread = (second - mean * mean).clamp_min(0.0).sqrt() * (n > 1).to(dtype)
+        agreements.append((agreeing + image_agree) / (n + 1.0))
+        offsets.append((3.0 * offset / (n + 1.0)).clamp(-1.0, 1.0))
+        mean = first / n.clamp_min(1.0)
+        spread = (second / n.clamp_min(1.0) - mean * mean).clamp_min(0.0).sqrt() * (n > 1).to(dtype)
         spreads.append((10.0 * spread).clamp(max=1.0))
+        drops.append(torch.log1p(1000.0 * dropped_sum / area) / 7.0)
     gray = image.to(dtype).mean(1, keepdim=True)
     channels += densities + agreements + offsets + spreads
     channels += [
@@ -187,6 +201,9 @@ def choice_features(
         (10.0 * _box_mean(_gradient(log_fill), 5) * has).clamp(max=1.0),
         has.expand(b, 1, height, width),
     ]
+    channels += drops[: len(WINDOWS) - 1]
+    raw_fill = fill_depth if raw_fill_depth is None else raw_fill_depth
+    channels.append((10.0 * (log_fill - raw_fill.clamp_min(tiny).log().unsqueeze(1)) * has).clamp(-1.0, 1.0))
     return torch.cat(channels, dim=1)
 
 
@@ -240,7 +257,7 @@ class HintPipeline(MVSModel):
         reject_outliers: drop hints that disagree with their neighbours before the rest sees them.
         hidden: width of the chooser's two hidden layers.
         candidates: the candidates the output may take, a non-empty subset of :data:`CANDIDATES`
-            (``("fill",)``: the fill only, an ablation; ``("network",)``: the network only).
+            (``("fill", "raw fill")``: the fills only, an ablation; ``("network",)``: the network only).
         """
 
         network: Mapping[str, Any] | None = None
@@ -295,8 +312,10 @@ class HintPipeline(MVSModel):
         return dict(self.network(batch))
 
     def forward(self, batch: Mapping[str, Any]) -> dict[str, Any]:
-        """See :class:`mvg.models.base.MVSModel`; adds ``fill [B,H,W]``, ``choice [B,H,W]`` (index
-        into :data:`CANDIDATES`), ``network_depth [B,H,W]`` and ``logits [B,K,H,W]``."""
+        """See :class:`mvg.models.base.MVSModel`; adds ``candidates [B,K,H,W]`` (each candidate's
+        depth, in the order of :data:`CANDIDATES`), the same as ``network_depth``, ``fill`` and
+        ``raw_fill`` ``[B,H,W]``, ``choice [B,H,W]`` (index into :data:`CANDIDATES`) and the
+        chooser's ``logits [B,K,H,W]``."""
         check_batch(batch)
         return self.finish(batch, self.match(batch))
 
@@ -308,19 +327,21 @@ class HintPipeline(MVSModel):
         net_depth, net_confidence = outputs["depth"], outputs["confidence"]
         if tuple(net_depth.shape) != (b, height, width):
             raise ValueError(f"matched['depth']: expected {[b, height, width]}, got {list(net_depth.shape)}")
-        fill, features, has_hints = self.prepare(batch, net_depth, net_confidence)
+        depths, features, has_hints = self.prepare(batch, net_depth, net_confidence)
         logits = self.chooser(features)
         allowed = torch.stack([self._allowed(c, has_hints) for c in CANDIDATES], dim=1).view(b, -1, 1, 1)
         if not bool(allowed.any(1).all()):  # fill only, and a sample without hints: nothing to output
             allowed = allowed | (torch.arange(len(CANDIDATES), device=allowed.device) == 0).view(1, -1, 1, 1)
         masked = logits.masked_fill(~allowed, -math.inf)
         best, choice = masked.max(1)
-        depth = torch.where(choice == 0, net_depth, fill)
+        depth = depths.gather(1, choice.unsqueeze(1)).squeeze(1)
         outputs.update(
             depth=depth,
             confidence=torch.sigmoid(best),
             network_depth=net_depth,
-            fill=fill,
+            fill=depths[:, 1],
+            raw_fill=depths[:, 2],
+            candidates=depths,
             choice=choice,
             logits=logits,
             stage_depths={**outputs.get("stage_depths", {}), "1": depth},
@@ -333,36 +354,57 @@ class HintPipeline(MVSModel):
         """Steps 1 and 3 and the chooser's input, given the network's ``[B, H, W]`` outputs.
 
         Returns:
-            ``(fill [B,H,W], features [B,F,H,W], has_hints [B] bool)``; ``fill`` is the network's
-            depth for a sample without hints.
+            ``(depths [B,K,H,W], features [B,F,H,W], has_hints [B] bool)``: the candidates' depths in
+            the order of :data:`CANDIDATES` (a fill is the network's depth for a sample without
+            hints; the raw fill is the fill for a sample whose clean-up dropped nothing).
         """
-        b = network_depth.shape[0]
+        b, _, height, width = check_batch(batch)
         dtype = network_depth.dtype
         image = batch["images"][:, 0].to(dtype)
-        hints = self.batch_hints(batch).to(dtype)
+        raw = self.hints(batch)
+        raw = image.new_zeros(b, 1, height, width) if raw is None else raw.to(dtype)
+        hints = self.clean_hints(raw).to(dtype)
         has_hints = (hints > 0).flatten(1).any(1)
-        fill = network_depth
-        if bool(has_hints.any()):
-            filled, _ = fill_hints(self.config.fill, hints, images=image)
-            fill = torch.where(has_hints.view(b, 1, 1), filled[:, 0].to(dtype), network_depth)
-        return fill, choice_features(image, hints, network_depth, network_confidence, fill), has_hints
+        fill, raw_fill = self.fills(image, raw, hints, network_depth)
+        features = choice_features(image, hints, network_depth, network_confidence, fill, raw, raw_fill)
+        return torch.stack([network_depth, fill, raw_fill], dim=1), features, has_hints
+
+    def fills(
+        self, image: torch.Tensor, raw: torch.Tensor, hints: torch.Tensor, network_depth: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Step 3: ``(fill, raw fill)`` ``[B,H,W]`` of the cleaned ``hints`` and of the ``raw`` ones
+        (``[B,1,H,W]``; ``image`` ``[B,3,H,W]``); the raw fill is computed only for the samples whose
+        clean-up dropped a hint (else it is the fill), and both are ``network_depth`` for a sample
+        without hints."""
+        has_hints = (hints > 0).flatten(1).any(1)
+        if not bool(has_hints.any()):
+            return network_depth, network_depth
+        fill = self._fill(image, hints, has_hints, network_depth)
+        dropped = ((raw > 0) & ~(hints > 0)).flatten(1).any(1)
+        raw_fill = self._fill(image, raw, has_hints & dropped, fill) if bool(dropped.any()) else fill
+        return fill, raw_fill
+
+    def _fill(self, image: torch.Tensor, hints: torch.Tensor, which: torch.Tensor, otherwise: torch.Tensor) -> torch.Tensor:
+        """``[B,H,W]``: the fill of ``hints`` for the samples ``which`` ``[B]``, ``otherwise`` elsewhere."""
+        filled, _ = fill_hints(self.config.fill, hints, images=image)
+        return torch.where(which.view(-1, 1, 1), filled[:, 0].to(otherwise.dtype), otherwise)
 
     def _allowed(self, candidate: str, has_hints: torch.Tensor) -> torch.Tensor:
         """``[B]`` bool: whether ``candidate`` may be output for each sample."""
         if candidate not in self.config.candidates:
             return torch.zeros_like(has_hints)
-        return has_hints if candidate == "fill" else torch.ones_like(has_hints)
+        return torch.ones_like(has_hints) if candidate == "network" else has_hints
 
     def loss(self, outputs: Mapping[str, Any], batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         """The chooser's loss: binary cross-entropy of each candidate's logit against whether its
         depth is right (within :data:`RIGHT_WITHIN` of the full-resolution GT), over valid GT (the
-        fill's only where a sample has hints). Train it with the network frozen."""
+        fills' only where a sample has hints). Train it with the network frozen."""
         stages = batch.get("stages")
         if stages is None or "1" not in stages:
             raise KeyError("batch: missing key 'stages'['1'] (full-resolution ground truth, see docs/architecture.md)")
         gt, mask = stages["1"]["depth"], stages["1"]["mask"].bool()
         has_hints = (self.batch_hints(batch) > 0).flatten(1).any(1)
-        loss = chooser_loss(outputs["logits"], [outputs["network_depth"], outputs["fill"]], gt, mask, has_hints)
+        loss = chooser_loss(outputs["logits"], list(outputs["candidates"].unbind(1)), gt, mask, has_hints)
         return loss, {"loss_choice": float(loss.detach()), "loss": float(loss.detach())}
 
 
@@ -376,10 +418,11 @@ def chooser_loss(
     logits: torch.Tensor, candidates: Sequence[torch.Tensor], gt: torch.Tensor, mask: torch.Tensor, has_hints: torch.Tensor
 ) -> torch.Tensor:
     """Mean binary cross-entropy of ``logits`` ``[B, K, H, W]`` against :func:`right_labels`, over
-    the pixels of ``mask`` ``[B, H, W]``; the fill's term only for the samples ``has_hints`` ``[B]``."""
+    the pixels of ``mask`` ``[B, H, W]``; the fills' terms (all but the first candidate's) only for
+    the samples ``has_hints`` ``[B]``."""
     labels = right_labels(candidates, gt)
     weight = mask.unsqueeze(1).expand_as(labels).to(logits.dtype).clone()
-    weight[:, 1] *= has_hints.view(-1, 1, 1).to(logits.dtype)
+    weight[:, 1:] *= has_hints.view(-1, 1, 1, 1).to(logits.dtype)
     terms = F.binary_cross_entropy_with_logits(logits, labels.to(logits.dtype), reduction="none")
     return (terms * weight).sum() / weight.sum().clamp_min(1.0)
 
