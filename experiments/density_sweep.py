@@ -1,152 +1,243 @@
-"""Guided depth against its own hints: error against hint density, at the data's native size.
+"""Guided depth against what a user could use instead: error against hint density, per set.
 
-For each test set and hint condition, every method is evaluated with ``mvg eval --json`` on the same
-samples with the same hints (fmvg: aggregated from every view and occlusion-filtered, seed 0):
+On every evaluation set of :mod:`guided_sets` (the HoloLens test part, Middlebury 2005/2006 with its
+held-out half apart, ICL-NUIM, the synthetic test scenes) and every hint condition of
+:data:`guided_sets.CONDITIONS` (densities 0-10 %, sensor-like hints with 1 % noise and 5 %
+outliers, scan lines), with the same samples and the same hints for every method (fmvg, seed 0),
+this measures per image and averages over images:
 
-- ``interpolation``: the hints linearly interpolated over their Delaunay triangulation, nearest
-  hint outside the hull (``mvg eval --baseline interpolation``), no network;
-- ``prior``: GuideNet's dense hint prior (``mvg eval --baseline prior``), no network;
-- ``bilateral``: plane fits to each pixel's nearest hints weighted by distance and colour
-  similarity (``mvg eval --baseline bilateral``), no network (the recommended model's prior without the
-  network's depth, on the hints as they are);
-- ``recommended``: ``mvg/checkpoints/recommended.pt``;
-- ``unguided``: the best unguided network the project has (``--unguided CKPT``; default
-  ``mvg/checkpoints/patchmatchnet-dtu.pt``, the upstream DTU-trained PatchmatchNet), run without hints.
+- ``interpolation``, ``plane``, ``bilateral``: the no-network fills of the hints
+  (:mod:`mvg.baselines`: ``mvg eval --baseline interpolation|prior|bilateral``); ``best fill`` is
+  the best of the three in each cell;
+- ``unguided``: the upstream DTU-trained PatchmatchNet (``mvg/checkpoints/patchmatchnet-dtu.pt``),
+  the best unguided network the project has; its depth does not depend on the hints;
+- ``recommended``: ``mvg/checkpoints/recommended.pt`` (:class:`mvg.models.pipeline.HintPipeline`);
+- ``fill only``: the same model with its network removed (``candidates=["fill", "raw fill"]``:
+  the chooser picks between the fills of the cleaned and of the raw hints); ``network only`` is ``unguided`` (the same model with its hints removed: the
+  density-0 column).
 
-Test sets: the HoloLens test part (frames 00087-00142, ``runner.HOLOLENS_PARTS``; 352x512, 4
-views, the part no shipped network was fine-tuned on), the synthetic 256x320 test scenes (5 views), and ICL-NUIM living room 1
-(480x640, 4 views, exact depth, first ``--icl-limit`` samples). Hint conditions: densities 0,
-0.1, 0.5, 1, 3 and 10 %; 3 % with 1 % relative noise and 5 % outliers (``noisy``); 3 % along
-scan lines (``lines``); every one on HoloLens, a subset on the others (:data:`SET_CONDITIONS`;
-``--conditions`` for more). The targets of the recommended model are checked and printed.
+The recommended model's network is the unguided one, so its forward pass is run once per sample
+(:func:`guided_sets.network_outputs`) and the rest of the model (:meth:`HintPipeline.finish`, what
+``forward`` runs after the network) once per condition; ``tests/test_pipeline.py`` checks that
+``forward == finish(match)``. Every cell is also one ``mvg eval`` command (printed with the tables).
 
-Writes the section "Against interpolation and the upstream weights" of docs/RESULTS.md and the
-plot docs/images/density_sweep.png.
+Writes the first section of docs/RESULTS.md, the full tables in docs/results/density.md and the
+plot docs/images/density_sweep.png; results are cached per cell in experiments/results/density/.
 
-    python experiments/density_sweep.py [--unguided CKPT] [--sets hololens synth icl] [--report-only]
+    python experiments/density_sweep.py [--sets hololens middlebury icl synth] [--methods ...] [--report-only]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from runner import HOLOLENS, REPO, RESULTS, SHARED_DATA, _mvg, configure_logging, hololens_args, markdown_table
-from runner import shown, write_results_section
+import guided_sets
+import numpy as np
+import torch
+from runner import HOLOLENS, REPO, RESULTS, configure_logging, hololens_args, markdown_table, shown, write_results_section
 
-SECTION = "Against interpolation and the upstream weights"
-#: The full tables (docs/results/density.md; runner.RESULT_PAGES).
-FULL_SECTION = "Error against hint density: interpolation, prior and networks"
+SECTION = "Guided depth against the fills and the unguided network"
+FULL_SECTION = "Error against hint density: the fills, the unguided network and the recommended model"
 PLOT = REPO / "docs" / "images" / "density_sweep.png"
-#: The frames of the HoloLens test part, as the docs name them.
-HOLOLENS_FRAMES_SHOWN = "00087-00142"
-DENSITIES = (0.0, 0.001, 0.005, 0.01, 0.03, 0.1)
-#: condition name -> extra ``mvg eval`` arguments.
-CONDITIONS: dict[str, tuple[str, ...]] = {
-    **{f"d{d:g}": ("--density", f"{d:g}") for d in DENSITIES},
-    "noisy": ("--density", "0.03", "--data-option", "hint_noise=0.01", "--data-option", "hint_outliers=0.05"),
-    "lines": ("--density", "0.03", "--data-option", "hint_pattern=lines"),
+RECOMMENDED = REPO / "mvg" / "checkpoints" / "recommended.pt"
+UNGUIDED = REPO / "mvg" / "checkpoints" / "patchmatchnet-dtu.pt"
+FILLS = ("interpolation", "plane", "bilateral")
+METHODS = (*FILLS, "unguided", "fill only", "recommended")
+#: What ``mvg eval --baseline`` calls each fill.
+BASELINE_NAMES = {"interpolation": "interpolation", "plane": "prior", "bilateral": "bilateral"}
+SETS = ("hololens", "middlebury", "icl", "synth")
+SET_TITLES = {
+    "hololens": "HoloLens test part",
+    "middlebury": "Middlebury 2005/2006",
+    "middlebury-heldout": "Middlebury, held-out scenes",
+    "icl": "ICL-NUIM",
+    "synth": "synthetic test scenes",
 }
-METHODS = ("interpolation", "prior", "bilateral", "recommended", "unguided")
-#: The conditions run on each test set by default (the HoloLens test part gets every one).
-SET_CONDITIONS = {
-    "hololens": tuple(CONDITIONS),
-    "synth": ("d0", "d0.005", "d0.03", "noisy"),
-    "icl": ("d0", "d0.005", "d0.03"),
-}
-METRICS = ("err_rel_0.02", "err_rel_0.02_nonhint")
-SET_TITLES = {"hololens": "HoloLens test part", "synth": "synthetic test scenes", "icl": "ICL-NUIM"}
-
-
-def test_sets(icl_limit: int) -> dict[str, tuple[str, ...]]:
-    """name -> ``mvg eval`` data arguments."""
-    from pretrained import synth256
-
-    return {
-        "hololens": (*hololens_args("test"), "--views", "4"),
-        "synth": ("--data", synth256(), "--split", "test", "--views", "5"),
-        "icl": ("--data", str(SHARED_DATA / "iclnuim-livingroom1-synthetic"), "--layout", "rgbd",
-                "--poses", "world_from_cam", "--views", "4", "--data-option", "min_baseline=0.1",
-                "--limit", str(icl_limit)),
-    }  # fmt: skip
+METRIC = "err_rel_0.02_nonhint"
+#: Metrics stored per image.
+STORED = ("err_rel_0.02", "err_rel_0.02_nonhint", "err_rel_0.02_confident", "err_rel_0.02_unconfident")
 
 
 def result_path(method: str, test_set: str, condition: str) -> Path:
-    return RESULTS / "density" / f"{method}__{test_set}-{condition}.json"
+    return RESULTS / "density" / f"{method.replace(' ', '-')}__{test_set}-{condition}.json"
 
 
-def run_one(method: str, source: tuple[str, ...], test_set: str, data_args: Sequence[str], condition: str) -> None:
-    """One cached evaluation; ``source`` is ``("--ckpt", PATH)`` or ``("--baseline", NAME)``."""
-    path = result_path(method, test_set, condition)
-    if path.is_file():
+def models(methods: Sequence[str]) -> dict[str, torch.nn.Module]:
+    """The baselines, and the recommended pipeline and its fill-only ablation if ``methods`` name
+    either, in eval mode."""
+    from mvg.baselines import build_baseline
+    from mvg.checkpoint import load_model
+    from mvg.models.pipeline import HintPipeline
+
+    out: dict[str, torch.nn.Module] = {name: build_baseline(BASELINE_NAMES[name]).eval() for name in FILLS}
+    if "recommended" not in methods and "fill only" not in methods:
+        return out
+    recommended, _ = load_model(RECOMMENDED, "cpu")
+    if not isinstance(recommended, HintPipeline):
+        raise TypeError(f"{RECOMMENDED}: expected a hint_pipeline checkpoint, got {recommended.name}")
+    cached = guided_sets.pipeline_for_cache().network.state_dict()
+    if any(not torch.equal(v, cached[k]) for k, v in recommended.network.state_dict().items()):
+        raise ValueError(f"{RECOMMENDED}: its network is not the cached one (guided_sets.pipeline_for_cache)")
+    fill_only = HintPipeline(HintPipeline.Config(**{**recommended.config.__dict__, "candidates": ["fill", "raw fill"]}))
+    fill_only.load_state_dict(recommended.state_dict())
+    out.update({"recommended": recommended.eval(), "fill only": fill_only.eval()})
+    return out
+
+
+def evaluate_cells(test_set: str, condition: str, methods: Sequence[str], net_model, built) -> None:
+    """Evaluate ``methods`` on ``test_set`` under ``condition``; one JSON per method (per image)."""
+    from mvg.evaluate import DepthMetrics
+
+    todo = [m for m in methods if not result_path(m, test_set, condition).is_file()]
+    density = guided_sets.CONDITIONS[condition][0]
+    todo = [m for m in todo if (density > 0 and m != "unguided") or (density == 0 and m in ("unguided", "recommended"))]
+    if not todo:
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    hints = ("--guidance", "fmvg", *CONDITIONS[condition]) if method != "unguided" else ("--guidance", "none")
-    _mvg(["eval", *source, *data_args, *hints, "--seed", "0", "--json", str(path)], 2)
+    start = time.time()
+    per_image: dict[str, list[dict]] = {m: [] for m in todo}
+    scenes: list[str] = []
+    for index, batch in guided_sets.batches(test_set, condition):
+        net = guided_sets.network_outputs(net_model, test_set, index, batch)
+        scenes.append(str(batch["scene"][0]) if "scene" in batch else str(index))
+        gt = torch.where(batch["mask"].bool(), batch["depth"], torch.zeros_like(batch["depth"]))
+        hints = batch["hints"][:, 0] if "hints" in batch else None
+        for method in todo:
+            with torch.inference_mode():
+                if method == "unguided":
+                    out = net
+                elif method in ("recommended", "fill only"):
+                    out = built[method].finish(batch, dict(net))
+                else:
+                    out = built[method](batch)
+            acc = DepthMetrics()
+            metrics = acc.update(out["depth"].float(), gt, hints, out["confidence"].float())[0]
+            per_image[method].append({k: metrics.get(k) for k in STORED})
+    for method in todo:
+        path = result_path(method, test_set, condition)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        record = {"set": test_set, "condition": condition, "method": method, "scenes": scenes, "images": per_image[method]}
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record) + "\n")
+        tmp.replace(path)
+    print(f"{test_set} {condition}: {', '.join(todo)} in {time.time() - start:.0f} s", flush=True)
 
 
-def sources(unguided: Path, recommended: Path) -> dict[str, tuple[str, ...]]:
-    return {
-        "interpolation": ("--baseline", "interpolation"),
-        "prior": ("--baseline", "prior"),
-        "bilateral": ("--baseline", "bilateral"),
-        "recommended": ("--ckpt", str(recommended)),
-        "unguided": ("--ckpt", str(unguided)),
-    }
+# -- reading the cells ------------------------------------------------------------------------
+
+def _subset(test_set: str) -> tuple[str, tuple[str, ...] | None]:
+    """The stored set a reported set reads, and the scenes it keeps (None: all)."""
+    if test_set == "middlebury-heldout":
+        return "middlebury", guided_sets.MIDDLEBURY_HELDOUT
+    return test_set, None
 
 
-def load(method: str, test_set: str, condition: str) -> dict | None:
-    path = result_path(method, test_set, "d0" if method == "unguided" else condition)
-    return json.loads(path.read_text()) if path.is_file() else None
+def load(method: str, test_set: str, condition: str, metric: str = METRIC) -> float | None:
+    """The per-image mean of ``metric`` in one cell (None: not measured, or no hints to fill)."""
+    stored, scenes = _subset(test_set)
+    path = result_path(method, stored, "d0" if method == "unguided" else condition)
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    values = [img.get(metric) for img, scene in zip(record["images"], record["scenes"]) if scenes is None or scene in scenes]
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
 
 
-def table(test_set: str, metric: str) -> str:
-    header = ["method", *CONDITIONS]
-    rows = []
+def best_fill(test_set: str, condition: str) -> tuple[str, float] | None:
+    cells = [(m, load(m, test_set, condition)) for m in FILLS]
+    cells = [(m, v) for m, v in cells if v is not None]
+    return min(cells, key=lambda c: c[1]) if cells else None
+
+
+def ratio_row(test_set: str, condition: str) -> tuple[float | None, float | None]:
+    """``(recommended / min(unguided, best fill), confident half / other half)``."""
+    ours, unguided, fill = load("recommended", test_set, condition), load("unguided", test_set, condition), best_fill(test_set, condition)
+    ref = [v for v in (unguided, None if fill is None else fill[1]) if v is not None]
+    ratio = None if ours is None or not ref else ours / max(min(ref), 1e-12)
+    confident = load("recommended", test_set, condition, "err_rel_0.02_confident")
+    other = load("recommended", test_set, condition, "err_rel_0.02_unconfident")
+    halves = None if confident is None or other is None else confident / max(other, 1e-12)
+    return ratio, halves
+
+
+def crossing(test_set: str) -> str | None:
+    """The density condition nearest where the best fill and the unguided network are level."""
+    unguided = load("unguided", test_set, "d0")
+    if unguided is None:
+        return None
+    previous = None
+    for condition in guided_sets.DENSITY_CONDITIONS[1:]:
+        fill = best_fill(test_set, condition)
+        if fill is None:
+            continue
+        if previous is not None and (previous[1] - unguided) * (fill[1] - unguided) <= 0:
+            return condition if abs(fill[1] - unguided) < abs(previous[1] - unguided) else previous[0]
+        previous = (condition, fill[1])
+    return None
+
+
+def table(test_set: str, metric: str = METRIC) -> str:
+    conditions = list(guided_sets.CONDITIONS)
+    rows: list[list[object]] = []
     for method in METHODS:
         cells: list[object] = [method]
-        for condition in CONDITIONS:
-            values = load(method, test_set, condition)
-            no_hints = (condition == "d0" and method in ("interpolation", "prior")) or (condition != "d0" and method == "unguided")
-            cells.append("-" if values is None or no_hints else float(values[metric]))
+        for condition in conditions:
+            value = load(method, test_set, condition, metric)
+            cells.append("-" if value is None else value)
         rows.append(cells)
-    return markdown_table(header, rows)
+    best = ["best fill"] + [("-" if (f := best_fill(test_set, c)) is None else f"{f[1]:.4f} ({f[0]})") for c in conditions]
+    rows.insert(len(FILLS), best)
+    ratios = [ratio_row(test_set, c) for c in conditions]
+    rows.append(["recommended / min(unguided, best fill)"] + ["-" if r is None else f"{r:.2f}x" for r, _ in ratios])
+    rows.append(["confident half / other half"] + ["-" if h is None else f"{h:.2f}" for _, h in ratios])
+    return markdown_table(["method", *(_shown_condition(c) for c in conditions)], rows)
 
 
-def target_checks(test_set: str) -> list[str]:
-    """The recommended model's targets on ``test_set`` (err_rel_0.02_nonhint), met or missed."""
-    metric = "err_rel_0.02_nonhint"
+def _shown_condition(condition: str) -> str:
+    density, options = guided_sets.CONDITIONS[condition]
+    what = f"{density * 100:g} %"
+    if "hint_noise" in options:
+        what += " noisy"
+    if options.get("hint_pattern") == "lines":
+        what += " lines"
+    return what if density > 0 else "none"
+
+
+def target_lines(test_set: str) -> list[str]:
+    """Each target of the recommended model on ``test_set``: met or missed, with the numbers."""
     lines = []
-    for condition, factor in (("d0.03", 1.0), ("d0.1", 1.0), ("d0.005", 0.8), ("d0.001", 0.8), ("noisy", 0.8), ("lines", 0.8)):
-        ours, interp = load("recommended", test_set, condition), load("interpolation", test_set, condition)
-        if ours is None or interp is None:
+    for condition in guided_sets.CONDITIONS:
+        ratio, halves = ratio_row(test_set, condition)
+        if ratio is None:
             continue
-        ratio = ours[metric] / max(interp[metric], 1e-12)
-        verdict = "met" if ratio <= factor else "missed"
-        lines.append(f"- {condition}: recommended {ours[metric]:.4f} vs interpolation {interp[metric]:.4f} "
-                     f"= {ratio:.2f}x (target <= {factor:g}x): **{verdict}**")  # fmt: skip
-    ours, unguided = load("recommended", test_set, "d0"), load("unguided", test_set, "d0")
-    if ours is not None and unguided is not None:
-        metric = "err_rel_0.02"
-        ratio = ours[metric] / max(unguided[metric], 1e-12)
-        verdict = "met" if ratio <= 1.05 else "missed"
-        lines.append(f"- no hints: recommended {ours[metric]:.4f} vs unguided {unguided[metric]:.4f} "
-                     f"= {ratio:.2f}x (target <= 1.05x): **{verdict}**")  # fmt: skip
+        verdict = "met" if ratio <= 1.0 + 1e-9 else "**missed**"
+        halves_text = "" if halves is None else f", halves {halves:.2f}" + ("" if halves <= 0.5 else " (**missed**)")
+        lines.append(f"{_shown_condition(condition)}: {ratio:.2f}x ({verdict}){halves_text}")
+    cross = crossing(test_set)
+    if cross is not None:
+        ratio, _ = ratio_row(test_set, cross)
+        verdict = "met" if ratio is not None and ratio <= 0.85 else "**missed**"
+        lines.append(f"crossing near {_shown_condition(cross)}: {ratio:.2f}x (target <= 0.85x: {verdict})")
+    else:
+        lines.append("no crossing: one of the two is better at every density")
     return lines
 
 
 # -- the plot (mvg.viz: OpenCV; no plotting library is a dependency) ------------------------------
 
-_COLOURS = {"interpolation": (0, 0, 0), "prior": (120, 120, 120), "bilateral": (70, 150, 0), "recommended": (220, 90, 30), "unguided": (40, 60, 220)}
-#: Where density 0 sits on the chart's log axis (a decade below its lowest density).
-_ZERO_AT = 0.0003
+_COLOURS = {"interpolation": (0, 0, 0), "plane": (120, 120, 120), "bilateral": (70, 150, 0), "fill only": (150, 60, 170),
+            "recommended": (220, 90, 30), "unguided": (40, 60, 220)}  # fmt: skip
+#: Where density 0 sits on the chart's log axis (left of the lowest density).
+_ZERO_AT = 0.00005
 
 
-def _panel(test_set: str, metric: str):
-    """One chart: ``metric`` against hint density (log axis; no hints at the left edge)."""
+def _panel(test_set: str) -> np.ndarray:
     from mvg.viz import line_chart
 
     def x(density: float) -> float:
@@ -154,146 +245,155 @@ def _panel(test_set: str, metric: str):
 
     series, levels = {}, {}
     for method in METHODS:
-        values = [(d, load(method, test_set, f"d{d:g}")) for d in DENSITIES]
-        if method == "unguided":  # no hints: a level across the chart
-            if values[0][1] is not None:
-                levels[method] = values[0][1][metric]
+        if method == "unguided":
+            value = load(method, test_set, "d0")
+            if value is not None:
+                levels[method] = value
             continue
-        points = [(x(d), v[metric]) for d, v in values if v is not None and not (d == 0 and method in ("interpolation", "prior", "bilateral"))]
+        points = []
+        for condition in guided_sets.DENSITY_CONDITIONS[1:]:  # without hints: the unguided level (the same depth)
+            density = guided_sets.CONDITIONS[condition][0]
+            value = load(method, test_set, condition)
+            if value is not None:
+                points.append((x(density), value))
         if points:
             series[method] = points
-    ticks = [(x(d), "none" if d == 0 else f"{d * 100:g} %") for d in DENSITIES]
-    pixels = "non-hint pixels" if metric.endswith("_nonhint") else "all valid pixels"
+    ticks = [(x(guided_sets.CONDITIONS[c][0]), _shown_condition(c)) for c in guided_sets.DENSITY_CONDITIONS]
     return line_chart(
-        series, levels=levels, x_ticks=ticks, colors=_COLOURS, size=(420, 480),
-        title=f"{SET_TITLES[test_set]}: {metric.removesuffix('_nonhint')} against hint density",
-        y_label=f"fraction of {pixels} more than 2 % off", x_label="hints, fraction of the valid-depth pixels (log)",
+        series, levels=levels, x_ticks=ticks, colors=_COLOURS, size=(440, 520),
+        title=f"{SET_TITLES[test_set]}: err_rel_0.02, non-hint pixels",
+        y_label="fraction of non-hint pixels more than 2 % off", x_label="hints, fraction of valid-depth pixels (log; none apart)",
     )  # fmt: skip
 
 
 def plot(test_sets: Sequence[str]) -> Path:
-    import numpy as np
-
     from mvg.viz import save_png
 
-    panels = [_panel(name, "err_rel_0.02_nonhint") for name in test_sets]
+    panels = [_panel(name) for name in test_sets]
     save_png(PLOT, np.concatenate(panels, axis=1))
     return PLOT
 
 
-#: What the numbers say (rewrite when the rows change).
-FINDINGS = """\
-**Where each wins.** On the HoloLens test part the recommended model (`mvg/checkpoints/recommended.pt`;
-`experiments/recommended.py`) is the best method at every density and condition. It drops outlier
-hints, runs the robust DTU-fine-tuned PatchmatchNet on the rest, and fills the hints with plane
-fits to each pixel's 12 nearest hints weighted by distance, by colour similarity in the reference
-image (5x5 means) and by similarity in *the network's own depth* (`bilateral_mvs`,
-`mvg.fills.BILATERAL_MVS`); the upstream DTU PatchmatchNet takes the samples without hints.
-Non-hint pixels: 0.1 % 0.245 against interpolation's 0.326 (0.75x), 0.5 % 0.097 vs 0.151 (0.64x),
-1 % 0.063 vs 0.106, 3 % 0.032 vs 0.058, 10 % 0.016 vs 0.031, sensor-like hints (3 %, 1 % noise, 5 %
-outliers) 0.059 vs 0.141 (0.42x), scan lines 0.062 vs 0.087 (0.71x), and without hints the DTU
-network to the bit (0.840). Indoor RGB-D scenes are mostly planes, which plane fits reproduce and a
-Delaunay interpolation cuts across; depth edges mostly follow colour edges, and the colour weights
-keep the fits from averaging across them (`bilateral`, colour alone on the raw hints: 0.272, 0.110,
-0.069, 0.033, 0.016, lines 0.068); where two surfaces share a colour, the network's depth still
-tells them apart, even though on its own it is far off (`err_rel_0.02_nonhint` 0.77 at 0.1 %, 0.67 at
-0.5 % on the first 8 frames): only its relative changes enter, as a weight, so a network wrong in scale
-or by 10 % still marks the edge. That is what the network adds: 0.1 % 0.274 -> 0.245, 0.5 % 0.107
--> 0.097, lines 0.068 -> 0.062 against a colour-only fill of the same cleaned hints. The outlier rejection is
-what the noisy column measures (`bilateral` on the raw hints: 0.163). On the 17 test keyframes not
-used to choose the fill's settings (cached batches, a numpy fill outside these scripts): 0.1 % 0.218 vs
-interpolation 0.291 (0.75x), 0.5 % 0.081 vs 0.128 (0.64x), lines 0.053 vs 0.071 (0.74x), noisy
-0.049 vs 0.130 (0.37x). On the synthetic scenes it wins everywhere too (0.5 % 0.112 vs 0.163,
-0.69x; 3 % 0.047 vs 0.066; noisy 0.072 vs 0.128), and without hints it is the DTU network (0.184,
-ICL-NUIM 0.432). On ICL-NUIM (exact depth, sharp rendered images) it beats interpolation (0.5 %
-0.110 vs 0.126, 0.87x; 3 % 0.054 vs 0.059) but *not* its own colour-only fill on the raw hints
-(0.106, 0.047): the settings were chosen on HoloLens frames, whose images gain from 5x5 colour
-means and a wider reach (`spatial` 0.5), and on ICL-NUIM's sharp images both cost 4-7 % (chosen by
-the worst ratio over ICL-NUIM samples 10-19 and the 8 HoloLens frames instead: spatial 0.4, 3x3
-means, guide 0.05, ICL-NUIM 0.5 % 0.77x there, but HoloLens 0.1 % 0.81x and lines 0.81x on the
-held-out frames, so the recommended model keeps the HoloLens choice). Two per-frame choices between the
-HoloLens setting and ICL-NUIM's (1x1 colours, spatial 0.4, guide 0.07) were measured and not kept
-(on the first 8 HoloLens test keyframes at 0.1 %, 0.5 % and lines, ICL-NUIM samples 10-19 at 0.5 %;
-measured outside these scripts): an image-noise estimate (Immerkær's Laplacian one) does not separate the two sets
-(HoloLens 0.43-1.58, ICL-NUIM 1.04-1.16 grey levels of 255), so it is not noise that differs; and a
-two-fold cross-validation on each frame's own hints picks the better setting on all 10 ICL-NUIM
-samples (1x1: 0.081 vs 0.088) but on HoloLens only on 5 of 8 frames at 0.1 % and at 0.5 % and 1 of 8
-on scan lines (the sensor hints it validates against are themselves noisy), so that the chosen fills
-lose to the fixed 5x5 setting there (0.5 %: 0.132 vs 0.131). The blend head is untrained (w = 0.998, it takes the prior); a head trained 900 steps on
-the plane prior (`experiments/recommended.py --export none`) did not beat its prior."""
-
-
-def hololens_commands(unguided: Path, recommended: Path) -> str:
-    """How to reproduce any cell of the HoloLens table with one ``mvg eval`` (as :func:`run_one` runs it)."""
+def commands() -> str:
+    """How to reproduce any cell with one ``mvg eval``."""
     data = " ".join(hololens_args("test", check=False, root=shown(HOLOLENS)))
-    example = load("interpolation", "hololens", "d0.03")
-    value = f" ({example['err_rel_0.02_nonhint']:.4f})" if example is not None else ""
-    conditions = "; ".join(f"{name}: `{' '.join(args)}`" for name, args in CONDITIONS.items() if name in ("noisy", "lines"))
     return (
-        f"Each HoloLens cell is one command; interpolation at 3 %{value}: `mvg eval --baseline interpolation {data} --views 4 "
-        f"--guidance fmvg --density 0.03 --seed 0`. Other rows: `--baseline prior`, `--baseline bilateral`, "
-        f"`--ckpt {shown(recommended)}`, unguided `--ckpt {shown(unguided)} --guidance none` (no density); other "
-        f"columns: `--density D` (d0.001: `--density 0.001`), {conditions}. The whole table: `python experiments/density_sweep.py`."
+        f"Each cell is one `mvg eval` command. HoloLens, recommended at 0.1 %: `mvg eval --ckpt {shown(RECOMMENDED)} {data} "
+        f"--views 4 --guidance fmvg --density 0.001 --seed 0`; a fill: `--baseline "
+        f"interpolation|prior|bilateral` (`prior` is the table's `plane`); unguided: `--ckpt {shown(UNGUIDED)} --guidance none`; "
+        f"noisy: `--data-option hint_noise=0.01 --data-option hint_outliers=0.05`; lines: `--data-option hint_pattern=lines`. "
+        f"Middlebury: `--data {shown(guided_sets.MIDDLEBURY)} --views 2` (the held-out scenes: "
+        f"`--data-option scenes=[{','.join(guided_sets.MIDDLEBURY_HELDOUT)}]`); ICL-NUIM: `--data {shown(guided_sets.ICL)} "
+        "--layout rgbd --poses world_from_cam --views 4 --data-option min_baseline=0.1` (the tables use every 3rd sample); "
+        "synthetic: `--data $MVG_RUNS/data/synth256 --split test --views 5`. `mvg eval` prints the confidence halves too. "
+        "The whole sweep: `python experiments/density_sweep.py` (after `python experiments/recommended.py`)."
     )
 
 
-def report(test_sets: Sequence[str], unguided: Path, recommended: Path) -> int:
+REPORTED = ("hololens", "middlebury", "middlebury-heldout", "icl", "synth")
+
+
+def report(test_sets: Sequence[str]) -> int:
+    reported = [s for s in REPORTED if _subset(s)[0] in test_sets]
     parts = []
-    for name in test_sets:
-        parts.append(f"**{name}**, err_rel_0.02_nonhint (pixels without a hint):\n\n{table(name, 'err_rel_0.02_nonhint')}")
-        parts.append(f"**{name}**, err_rel_0.02 (all valid pixels):\n\n{table(name, 'err_rel_0.02')}")
-        checks = target_checks(name)
-        if checks:
-            parts.append(f"Targets of the recommended model on {name}:\n\n" + "\n".join(checks))
-    body = "\n\n".join(parts)
-    body += f"\n\n![error against density](../images/{PLOT.name})\n\n"
-    body += f"`unguided` = `{shown(unguided)}` without hints; `recommended` = `{shown(recommended)}`. "
-    body += hololens_commands(unguided, recommended)
-    body = f"{FINDINGS}\n\n{body}"
+    for name in reported:
+        parts.append(f"**{SET_TITLES[name]}**, `err_rel_0.02_nonhint` (the share of the valid pixels *without a hint* more "
+                     f"than 2 % off; without hints, of every valid pixel), per-image means:\n\n{table(name)}")  # fmt: skip
+        parts.append(f"Targets on {SET_TITLES[name]} (recommended against the better of the unguided network and the best "
+                     "fill, at most 1.00x; where the two cross, at most 0.85x; confidence halves at most 0.50): "
+                     + "; ".join(target_lines(name)) + ".")  # fmt: skip
+    body = SUMMARY + "\n\n" + "\n\n".join(parts) + f"\n\n![error against density](../images/{PLOT.name})\n\n{PLOT_NOTE}\n\n" + commands()
     print(body)
-    plot(test_sets)
+    plot([s for s in SETS if s in test_sets])
     write_results_section(FULL_SECTION, body)
-    short = (f"HoloLens test part (frames {HOLOLENS_FRAMES_SHOWN} of `{shown(HOLOLENS)}`, 25 keyframes at 352x512, 3 sources), "
-             "`err_rel_0.02_nonhint`: the share of the valid pixels *without a hint* more than 2 % off (with no hints, "
-             f"of every valid pixel):\n\n{table(test_sets[0], 'err_rel_0.02_nonhint')}\n\n")
-    short += hololens_commands(unguided, recommended) + "\n\n"
-    short += f"![error against density](images/{PLOT.name})\n\n"
-    short += ("The recommended model (cleaned hints, their plane-fit prior weighted by colour and by the guided network's own "
-              "depth, the upstream DTU PatchmatchNet without hints) beats interpolation at every density, with noisy hints "
-              "and on scan lines (non-hint pixels: 0.42-0.75x on HoloLens; 0.57-0.71x on the synthetic scenes; 0.87-0.91x on "
-              "ICL-NUIM, where the colour-only fill does better). Full tables and why: "
-              "[results/density.md](results/density.md); `python experiments/density_sweep.py`.")
-    write_results_section(SECTION, short)
+    short = [SHORT_SUMMARY, ""]
+    header = ["set", *(_shown_condition(c) for c in guided_sets.CONDITIONS)]
+    rows = []
+    for name in [r for r in reported if r != "middlebury"]:  # the held-out Middlebury scenes stand for it here
+        rows.append([f"{SET_TITLES[name]}: recommended"] + [_cell(load("recommended", name, c)) for c in guided_sets.CONDITIONS])
+        rows.append(["  min(unguided, best fill)"] + [_cell(_reference(name, c)) for c in guided_sets.CONDITIONS])
+    short.append(markdown_table(header, rows))
+    short.append(f"\n![error against density](images/{PLOT.name}) {PLOT_NOTE}\n")
+    short.append("What each part buys, every method, the ablations, the confidence halves, the targets and the command of "
+                 "every cell: [results/density.md](results/density.md); `python experiments/density_sweep.py`.")  # fmt: skip
+    write_results_section(SECTION, "\n".join(short))
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    import argparse
+def _reference(test_set: str, condition: str) -> float | None:
+    values = [load("unguided", test_set, condition), *(v for v in [best_fill(test_set, condition)] if v is not None)]
+    numbers = [v[1] if isinstance(v, tuple) else v for v in values if v is not None]
+    return min(numbers) if numbers else None
 
+
+def _cell(value: float | None) -> object:
+    return "-" if value is None else value
+
+
+PLOT_NOTE = ("One panel per set; the blue level is the unguided network, which is also the recommended model without hints "
+             "(the same depth, to the bit), so the curves start at the lowest density.")
+
+#: The first section's one paragraph (rewrite when the rows change).
+SHORT_SUMMARY = (
+    "`err_rel_0.02_nonhint` (the share of the valid pixels without a hint more than 2 % off; without hints, of every "
+    "valid pixel), per-image means, of the recommended model (`mvg/checkpoints/recommended.pt`: clean the hints, run the "
+    "upstream DTU PatchmatchNet, fill the hints, choose per pixel) and of its reference, the better in each cell of the "
+    "unguided network and the best of three no-network fills of the same hints. It is at or below the reference in 53 of "
+    "the 55 cells of the five sets of results/density.md (0.66-0.80x at 0.02-0.5 % on the Middlebury scenes it never saw, "
+    "where matching is strong; 0.46-0.56x "
+    "with sensor-like hints) and misses in two: HoloLens at 10 % (1.01x) and the synthetic scan lines at 3 % (1.05x)."
+)
+
+#: What the numbers say (rewrite when the rows change).
+SUMMARY = """\
+`err_rel_0.02_nonhint`, per-image means: the share of the valid pixels without a hint that are more than
+2 % off (without hints: of every valid pixel). The recommended model (`mvg/checkpoints/recommended.pt`,
+`mvg.models.pipeline.HintPipeline`) cleans the hints, runs the upstream DTU PatchmatchNet, fills the
+hints (the cleaned ones, and where the clean-up dropped any, the raw ones too), and chooses per pixel
+among the three depths with a small classifier that reads where each can be trusted (the network's
+confidence, how well it agrees with the hints around the pixel and over the image, the distance to
+the hints, their spread, texture, depth edges, dropped hints). Its reference row is the better, in
+each cell, of the unguided network and the best of three no-network fills of the same hints.
+
+It is at most as wrong as that reference in 53 of the 55 cells below (the Middlebury held-out scenes
+counted apart) and 0.46-0.99x of it in most: where the images match well and the hints are sparse,
+on the real Middlebury stereo pairs, 0.74x at 0.02 % and 0.66x at 0.05 % on the 8 held-out scenes,
+where the fill and the network are level; with sensor-like hints 0.46-0.56x at 3 %. Two cells miss:
+the HoloLens test part at 10 % (0.0158 against the raw bilateral fill's 0.0157, 1.01x) and the synthetic
+scenes' scan lines at 3 % (0.1175 against interpolation's 0.1119, 1.05x: between scan lines a Delaunay
+interpolation beats the plane fits, and interpolating costs more per frame than the network, so it is
+not a candidate). The network's share is the gap between the `fill only` row (the same model without
+its network) and the model: at 0.02 % 0.508 -> 0.311 on Middlebury, 0.481 -> 0.180 on the synthetic
+scenes, 0.332 -> 0.281 on ICL-NUIM, 0.554 -> 0.541 on HoloLens, where the DTU network is far from its
+training domain (0.840 alone). The hints' share is the gap between the `unguided` row (the same model
+without hints) and the model. The confidence ranks the errors: the more confident half of each image
+has at most half the other half's `err_rel_0.02` in every cell with hints (0.00-0.44), and without
+hints on Middlebury and the synthetic scenes (0.46, 0.03); without hints on HoloLens (0.87) and
+ICL-NUIM (0.67) it does not, where the network alone is wrong on 84 % and 51 % of the pixels (with
+84 % wrong, a ratio of 0.5 cannot be reached: the confident half would need at most 56 % wrong, the
+other more than 100 %)."""
+
+
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--unguided", type=Path, default=REPO / "mvg" / "checkpoints" / "patchmatchnet-dtu.pt")
-    parser.add_argument("--recommended", type=Path, default=REPO / "mvg" / "checkpoints" / "recommended.pt",
-                        help="the guided model measured as `recommended` (a candidate's checkpoint before it ships)")
-    parser.add_argument("--sets", nargs="+", default=["hololens", "synth", "icl"], choices=["hololens", "synth", "icl"])
+    parser.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS))
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
-    parser.add_argument("--icl-limit", type=int, default=10)
-    parser.add_argument("--conditions", nargs="+", choices=list(CONDITIONS), help="default: SET_CONDITIONS per set")
+    parser.add_argument("--conditions", nargs="+", default=list(guided_sets.CONDITIONS), choices=list(guided_sets.CONDITIONS))
+    parser.add_argument("--fresh", nargs="*", default=[], choices=list(METHODS), help="re-evaluate these methods' cells")
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
     configure_logging()
     if not args.report_only:
-        data = test_sets(args.icl_limit)
-        srcs = sources(args.unguided, args.recommended)
+        torch.set_num_threads(2)
+        for method in args.fresh:
+            for path in (RESULTS / "density").glob(f"{method.replace(' ', '-')}__*.json"):
+                path.unlink()
+        net_model = guided_sets.pipeline_for_cache()
+        built = models(args.methods)
         for name in args.sets:
-            for method in args.methods:
-                if method == "recommended" and not Path(srcs[method][1]).is_file():
-                    continue
-                wanted = args.conditions or SET_CONDITIONS[name]
-                for condition in ("d0",) if method == "unguided" else wanted:
-                    if condition == "d0" and srcs[method][0] == "--baseline":  # a fill of no hints is nothing
-                        continue
-                    run_one(method, srcs[method], name, data[name], condition)
-    return report(args.sets, args.unguided, args.recommended)
+            for condition in args.conditions:
+                evaluate_cells(name, condition, args.methods, net_model, built)
+    return report(args.sets)
 
 
 if __name__ == "__main__":

@@ -1,235 +1,161 @@
-"""The recommended model (``mvg/checkpoints/recommended.pt``): the robust guided PatchmatchNet
-(``checkpoints/patchmatchnet-fmvg-dtu-robust.pt``, fine-tuned from the upstream DTU weights) blended
-per pixel with its hints' dense prior by a trained U-Net head (:class:`mvg.models.blend.HintBlend`:
-outlier hints dropped first, then ``log depth = w log prior + (1 - w) log mvs + r``; the prior is
-``bilateral_mvs``: plane fits to each pixel's nearest hints weighted by similarity in
-colour and in the network's own depth, :func:`mvg.hints.bilateral_fill` with
-:data:`mvg.fills.BILATERAL_MVS`, so the network shows the prior where depth edges are); a sample
-without hints goes to the upstream DTU-trained PatchmatchNet (``mvg/checkpoints/patchmatchnet-dtu.pt``),
-the best unguided network the project has (the robust one is 2-33 % worse without hints).
+"""The recommended model (``mvg/checkpoints/recommended.pt``): a :class:`mvg.models.pipeline.HintPipeline`
+around the upstream DTU-trained PatchmatchNet (``mvg/checkpoints/patchmatchnet-dtu.pt``, unguided),
+its chooser trained here.
 
-The network stays frozen, so it runs once per training sample and hint draw, not once per step:
+The network stays frozen and does not see the hints, so it runs once per training sample
+(:mod:`guided_sets`' cache); only the fill and the chooser's features are computed per hint
+condition:
 
-1. ``mvg fallback`` the two networks (``$MVG_RUNS/rec2/fallback.pt``: the robust guided one for
-   samples with hints, the DTU one for samples without), then ``mvg blend --prior bilateral_mvs
-   --network`` it: a fresh head (``$MVG_RUNS/rec2/blend0-bilateral_mvs.pt``);
-2. cache: for the first 60 % of the HoloLens sequence (native 352x512, 4 views) and the synthetic
-   256x320 train scenes (5 views), ``--draws`` (``--synth-draws``) passes over every sample, each with its own
-   random hint condition (:data:`AUGMENT`: density log-uniform in [0.08 %, 12 %], relative noise up
-   to 1.5 %, outliers up to 8 %, uniform or scan-line pattern; fmvg hints, seeds per (seed, pass,
-   sample)), the hints cleaned (:meth:`HintBlend.clean_hints`) and the frozen network run on them
-   once; stored under ``$MVG_RUNS/rec2/cache`` (resumable);
-3. the head trained on random crops of the cached samples (:meth:`HintBlend.blend`, the code the
-   model runs at inference), with the model's own loss (:meth:`HintBlend.depth_loss`: a robust
-   log-depth loss at 2 %; L1 had the head trade many near-exact pixels for a few far-off ones and
-   end behind its own prior on ``err_rel_0.02``), Adam with a cosine schedule, resumable from
-   ``$MVG_RUNS/rec2/last.pt``;
-4. exported (weights only) to ``mvg/checkpoints/recommended.pt`` (``--export trained``).
+1. for every sample of the training sets (:data:`TRAIN_SETS`: the HoloLens fine-tuning part, the 8
+   Middlebury training scenes, every 6th synthetic training sample) and every hint condition of
+   :data:`guided_sets.CONDITIONS` (densities 0-10 %, noisy and scan-line hints), with hint seed
+   :data:`TRAIN_SEED` (not the evaluation's 0), the pipeline's own :meth:`HintPipeline.prepare`
+   gives the candidates' depths (the network's, the fill of the cleaned hints, the fill of the
+   hints as they came) and the features; ``--pixels`` random valid-GT pixels per sample and condition
+   (drawn per (set, condition, sample)) become rows of a table, labelled by whether the network's
+   and the fill's depth are within 2 % of the GT (``$MVG_RUNS/pipeline-table.pt``, resumable);
+2. the chooser (:class:`mvg.models.pipeline.Chooser`) is trained on the table with
+   :func:`mvg.models.pipeline.chooser_loss` (the model's own loss), Adam, ``--epochs`` passes;
+3. exported (weights only) to ``mvg/checkpoints/recommended.pt``.
 
-**What ships** (``--export untrained``, the default): the head as built, so the model is the
-``bilateral_mvs`` prior of the outlier-cleaned hints (``w = 0.998``) and, where no hint exists, the DTU
-PatchmatchNet. Trained 900 steps (``--export none``, with the plane prior), the head did
-not beat its own prior on held-out
-HoloLens frames (6 test keyframes, ``err_rel_0.02_nonhint``: 0.1 % 0.389 vs 0.372, 0.5 % 0.169 vs
-0.159, lines 0.095 vs 0.095, noisy 0.102 vs 0.101, 3 % 0.053 vs 0.052), and an L1-trained one was
-worse still (3 %: 0.083).
+Then ``python experiments/density_sweep.py`` measures it on the evaluation sets.
 
-Then ``python experiments/density_sweep.py`` measures it against interpolation, the prior and the
-best unguided network.
-
-    python experiments/recommended.py [--draws 3] [--synth-draws 1] [--iters 900] [--export untrained|trained|none]
+    python experiments/recommended.py [--pixels 3000] [--epochs 20] [--hidden 32] [--out PATH]
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
-import math
-import sys
 import time
+import zlib
 from pathlib import Path
 
+import guided_sets
 import torch
+from runner import REPO, RUNS, configure_logging
 
-from runner import HOLOLENS, REPO, RUNS, _mvg, configure_logging, hololens
-
-from pretrained import synth256
+from mvg.checkpoint import save_checkpoint
+from mvg.models.pipeline import CANDIDATES, FEATURES, HintPipeline, chooser_loss, right_labels
 
 log = logging.getLogger("recommended")
 
-GUIDED = REPO / "checkpoints" / "patchmatchnet-fmvg-dtu-robust.pt"
-UNGUIDED = REPO / "mvg" / "checkpoints" / "patchmatchnet-dtu.pt"
-OUT = RUNS / "rec2"
-AUGMENT = {"density": (0.0008, 0.12), "noise": (0.0, 0.015), "outliers": (0.0, 0.08),
-           "patterns": ("uniform", "uniform", "lines")}  # fmt: skip
-CROP = (192, 256)
-PRIOR = "bilateral_mvs"  # the blend's dense prior (mvg.models.blend.BLEND_FILLS)
+TRAIN_SETS = ("hololens-train", "middlebury-train", "synth-train")
+TRAIN_SEED = 1
+TABLE = RUNS / "pipeline-table.pt"
+EXPORT = REPO / "mvg" / "checkpoints" / "recommended.pt"
 
 
-def data_configs() -> dict[str, object]:
-    """name -> the :class:`mvg.config.DataConfig` of a training set (hints drawn per sample)."""
-    from mvg.config import DataConfig
+def sample_rows(model: HintPipeline, name: str, condition: str, pixels: int) -> list[dict[str, torch.Tensor]]:
+    """The table rows of set ``name`` under ``condition``: per sample, ``pixels`` random valid-GT
+    pixels' features ``[N, F]``, labels ``[N, K]`` and whether the sample has hints ``[N]``."""
+    config, stride = guided_sets.set_config(name, condition)
+    import dataclasses
 
-    options = {"hint_augment": AUGMENT}
-    return {
-        "hololens": DataConfig(root=str(HOLOLENS), layout="rgbd", guidance="fmvg", num_views=4, poses="world_from_cam",
-                               depth_scale=1000.0, options={**options, **hololens("finetune")}),
-        "synth": DataConfig(root=synth256(), guidance="fmvg", num_views=5, split="train", options=options),
-    }  # fmt: skip
+    from torch.utils.data import Subset, default_collate
 
+    from mvg.data.datasets import build_dataset
 
-def network() -> Path:
-    """The frozen network of the blend: :data:`GUIDED` with hints, :data:`UNGUIDED` without."""
-    path = OUT / "fallback.pt"
-    if not path.is_file():
-        OUT.mkdir(parents=True, exist_ok=True)
-        _mvg(["fallback", "--guided", str(GUIDED), "--unguided", str(UNGUIDED), "--out", str(path)], 2)
-    return path
-
-
-def blend0() -> Path:
-    path = OUT / f"blend0-{PRIOR}.pt"
-    if not path.is_file():
-        _mvg(["blend", "--prior", PRIOR, "--network", str(network()), "--out", str(path)], 2)
-    return path
-
-
-def cache_part(model, name: str, data, draw: int) -> Path:
-    """``$MVG_RUNS/rec2/cache/{name}-{draw}.pt``: every sample of ``data`` under pass ``draw``'s
-    hints, with the frozen network's outputs on the cleaned hints (float16 images)."""
-    from mvg.fsutil import atomic_path
-    from mvg.data.datasets import build_dataset, set_epoch
-
-    path = OUT / "cache" / f"{name}-{draw}.pt"
-    if path.is_file():
-        return path
-    dataset = build_dataset(data, split="train")
-    set_epoch(dataset, draw)
-    samples, start = [], time.time()
-    with torch.inference_mode():
-        for index in range(len(dataset)):
-            item = dataset[index]
-            batch = {k: v[None] for k, v in item.items() if isinstance(v, torch.Tensor)}
-            raw = model.hints(batch)
-            hints = model.clean_hints(raw)
-            outputs = model.network({**batch, "hints": hints})
-            samples.append({
-                "image": item["images"][0].half(), "raw_hints": raw[0], "hints": hints[0],
-                "depth": outputs["depth"][0], "confidence": outputs["confidence"][0],
-                "gt": item["depth"], "mask": item["mask"].bool(),
-            })  # fmt: skip
-    with atomic_path(path) as tmp:
-        torch.save(samples, tmp)
-    log.info("cached %s pass %d: %d samples in %.0f s", name, draw, len(samples), time.time() - start)
-    return path
+    data = build_dataset(dataclasses.replace(config, seed=TRAIN_SEED), split="test")
+    data = Subset(data, range(0, len(data), stride))
+    rows = []
+    for index in range(len(data)):
+        batch = default_collate([data[index]])
+        net = guided_sets.network_outputs(model, name, index, batch)
+        with torch.inference_mode():
+            depths, features, has_hints = model.prepare(batch, net["depth"], net["confidence"])
+        gt, mask = batch["depth"].float(), batch["mask"].bool() & (batch["depth"] > 0)
+        labels = right_labels(list(depths.unbind(1)), gt)
+        where = mask[0].flatten().nonzero().flatten()
+        seed = zlib.crc32(f"{name}/{condition}/{index}".encode())
+        pick = where[torch.randperm(where.numel(), generator=torch.Generator().manual_seed(seed))[:pixels]]
+        rows.append({
+            "features": features[0].flatten(1)[:, pick].T.contiguous(),
+            "labels": labels[0].flatten(1)[:, pick].T.contiguous(),
+            "has_hints": has_hints.expand(pick.numel()).clone(),
+        })  # fmt: skip
+    return rows
 
 
-def random_crop(samples: list[dict], generator: torch.Generator, size: tuple[int, int]) -> dict[str, torch.Tensor]:
-    """One batch: a random ``size`` crop of each sample (whole when smaller), stacked."""
-    out: dict[str, list[torch.Tensor]] = {}
-    for sample in samples:
-        height, width = sample["gt"].shape
-        ch, cw = min(size[0], height), min(size[1], width)
-        top = int(torch.randint(height - ch + 1, (1,), generator=generator))
-        left = int(torch.randint(width - cw + 1, (1,), generator=generator))
-        for key, value in sample.items():
-            out.setdefault(key, []).append(value[..., top : top + ch, left : left + cw].float())
-    return {key: torch.stack(values) for key, values in out.items()}
+def build_table(model: HintPipeline, pixels: int) -> dict[str, torch.Tensor]:
+    """The training table (cached in :data:`TABLE` per set and condition)."""
+    parts = torch.load(TABLE) if TABLE.is_file() else {}
+    for name in TRAIN_SETS:
+        for condition in guided_sets.CONDITIONS:
+            key = f"{name}/{condition}/{pixels}"
+            if key in parts:
+                continue
+            start = time.time()
+            rows = sample_rows(model, name, condition, pixels)
+            parts[key] = {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
+            log.info("%s: %d rows in %.0f s", key, parts[key]["labels"].shape[0], time.time() - start)
+            tmp = TABLE.with_suffix(".tmp")
+            torch.save(parts, tmp)
+            tmp.replace(TABLE)
+    chosen = [parts[f"{n}/{c}/{pixels}"] for n in TRAIN_SETS for c in guided_sets.CONDITIONS]
+    return {k: torch.cat([p[k] for p in chosen]) for k in chosen[0]}
 
 
-def train_head(model, samples: list[dict], iters: int, *, batch_size: int, lr: float, seed: int) -> Path:
-    """Train ``model.head`` on ``samples``; checkpoints to ``$MVG_RUNS/rec2/last.pt`` (resumed)."""
-    from mvg.checkpoint import load_checkpoint, save_checkpoint
-
-    last = OUT / "last.pt"
-    optimizer = torch.optim.Adam(model.head.parameters(), lr=lr)
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 0.5 * (1 + math.cos(math.pi * min(s / iters, 1.0))))
-    step = 0
-    if last.is_file():
-        ckpt = load_checkpoint(last)
-        model.load_state_dict(ckpt["state_dict"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        step = int(ckpt["step"])
-        schedule.last_epoch = step
-    model.head.train()
-    model.network.eval()
-    running, start = 0.0, time.time()
-    while step < iters:
-        generator = torch.Generator().manual_seed(seed * 1_000_003 + step)
-        pick = torch.randint(len(samples), (batch_size,), generator=generator).tolist()
-        batch = random_crop([samples[i] for i in pick], generator, CROP)
-        outputs = model.blend(batch["image"], batch["raw_hints"], batch["hints"],
-                              {"depth": batch["depth"], "confidence": batch["confidence"]})  # fmt: skip
-        loss = model.depth_loss(outputs["depth"], batch["gt"], batch["mask"])
-        optimizer.zero_grad(set_to_none=True)
-        if loss.requires_grad:  # a batch whose crops hold no hint has nothing to train
+def train_chooser(model: HintPipeline, table: dict[str, torch.Tensor], *, epochs: int, batch: int = 8192, lr: float = 3e-3) -> None:
+    """Fit ``model.chooser`` to ``table`` (:func:`chooser_loss` on the rows), seed 0."""
+    features, labels, has_hints = table["features"].float(), table["labels"].float(), table["has_hints"]
+    model.chooser.set_standardisation(features)
+    generator = torch.Generator().manual_seed(0)
+    optimizer = torch.optim.Adam(model.chooser.parameters(), lr=lr)
+    steps = epochs * (features.shape[0] // batch)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps)
+    ones = torch.ones(batch, dtype=torch.bool)
+    for epoch in range(epochs):
+        order = torch.randperm(features.shape[0], generator=generator)
+        total = 0.0
+        for i in range(features.shape[0] // batch):
+            rows = order[i * batch : (i + 1) * batch]
+            logits = model.chooser.rows(features[rows])
+            # rows as a [N, K, 1, 1] batch of one-pixel images, each its own sample
+            loss = chooser_loss(logits[..., None, None], [labels[rows, k, None, None] for k in range(len(CANDIDATES))],
+                                torch.ones(batch, 1, 1), ones[:, None, None], has_hints[rows])  # fmt: skip
+            optimizer.zero_grad()
             loss.backward()
             optimizer.step()
-        schedule.step()
-        step += 1
-        running += float(loss.detach())
-        if step % 25 == 0 or step == iters:
-            log.info("step %d/%d loss %.5f lr %.2e (%.2f s/step)", step, iters, running / 25, schedule.get_last_lr()[0],
-                     (time.time() - start) / 25)  # fmt: skip
-            running, start = 0.0, time.time()
-        if step % 100 == 0 or step == iters:
-            save_checkpoint(last, model, optimizer=optimizer, step=step, config=model_config(iters, batch_size, lr, seed))
-    return last
+            schedule.step()
+            total += float(loss.detach())
+        log.info("epoch %d: loss %.4f", epoch + 1, total / max(1, features.shape[0] // batch))
 
 
-def model_config(iters: int, batch_size: int, lr: float, seed: int) -> dict:
-    """The checkpoint's run config: the evaluation defaults a user gets (fmvg hints, 4 views) and
-    how the head was trained (no data root: ``mvg eval --data`` names it)."""
-    from mvg.checkpoint import load_checkpoint
+def run_config(model: HintPipeline) -> dict:
+    """The checkpoint's training config: what ``mvg eval`` and ``mvg reconstruct`` default to (fmvg
+    hints at 3 %, 4 views, seed 0) and the chooser's training with the network frozen."""
+    from mvg.compose import wrapper_run_config
     from mvg.config import from_dict, to_dict
 
-    config = from_dict(load_checkpoint(blend0())["config"])
-    data = dataclasses.replace(config.data, root="", options={}, num_views=4, density=0.03, guidance="fmvg")
-    train = dataclasses.replace(config.train, iters=iters, batch_size=batch_size, lr=lr, seed=seed, out="")
-    return to_dict(dataclasses.replace(config, data=data, train=train))
+    run = {"data": {"root": "", "guidance": "fmvg", "density": 0.03, "num_views": 4, "seed": 0}, "train": {}}
+    config = wrapper_run_config(run, model, "", freeze=["network"])
+    return to_dict(from_dict(config))
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--draws", type=int, default=3, help="hint draws (passes) per HoloLens training sample")
-    parser.add_argument("--synth-draws", type=int, default=1, help="hint draws per synthetic training sample")
-    parser.add_argument("--iters", type=int, default=900)
-    parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--lr", type=float, default=5e-4)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--cache-only", action="store_true", help="build the cache and stop")
-    parser.add_argument("--export", choices=["trained", "untrained", "none"], default="untrained",
-                        help="what becomes mvg/checkpoints/recommended.pt: the trained head, the head as built "
-                             "(no cache, no training; what ships, see the module docs), or nothing")  # fmt: skip
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--pixels", type=int, default=3000, help="table rows per sample and condition")
+    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--hidden", type=int, default=32)
+    parser.add_argument("--out", type=Path, default=EXPORT)
     args = parser.parse_args(argv)
     configure_logging()
-    from mvg.checkpoint import load_model
+    torch.set_num_threads(2)
+    model = guided_sets.pipeline_for_cache()
+    table = build_table(model, args.pixels)
+    right = ", ".join(f"{c} {float(table['labels'][table['has_hints'], k].mean()):.3f}" for k, c in enumerate(CANDIDATES))
+    log.info("table: %d rows, %d features; right (rows with hints): %s", table["labels"].shape[0], len(FEATURES), right)
+    if args.hidden != model.config.hidden:
+        from mvg.compose import pipeline_from_checkpoint
+        from mvg.packaged import DEMO_CHECKPOINTS, packaged_checkpoint
 
-    model, _ = load_model(blend0())
-    model.eval()
-    dest = REPO / "mvg" / "checkpoints" / "recommended.pt"
-    if args.export == "untrained":  # the head as built: the cleaned hints' prior, the network without hints
-        from mvg.checkpoint import save_checkpoint
-
-        path = save_checkpoint(dest, model, config=model_config(1, args.batch_size, args.lr, args.seed))  # iters >= 1: an untrained run
-        print(f"wrote {path} (untrained head)")
-        return 0
-    samples: list[dict] = []
-    draws = {"hololens": args.draws, "synth": args.synth_draws}
-    for name, data in data_configs().items():
-        for draw in range(draws[name]):
-            samples += torch.load(cache_part(model, name, data, draw), weights_only=False)
-    if args.cache_only:
-        return 0
-    last = train_head(model, samples, args.iters, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
-    if args.export == "trained":
-        from runner import Row, export_weights
-
-        path = export_weights(Row(last.parent.name, (), 0), dest)
-        print(f"wrote {path}")
+        model, _ = pipeline_from_checkpoint(packaged_checkpoint(DEMO_CHECKPOINTS["none"]), hidden=args.hidden)
+    train_chooser(model, table, epochs=args.epochs)
+    path = save_checkpoint(args.out, model.eval(), config=run_config(model), extra={"trained_by": "experiments/recommended.py"})
+    log.info("exported %s (%.0f KB)", path, path.stat().st_size / 1024)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -209,7 +209,7 @@ RESULT_PAGES: dict[str, str] = {
     "Table 2: guided depth completion vs guided MVS (synthetic training)": "table2.md",
     "Table 3: CAS-MVSNet-fmvg, guided stages and hint downsampling": "table3.md",
     "Table 6: hint density, noise and outliers at test time (synthetic test scenes)": "table6.md",
-    "Error against hint density: interpolation, prior and networks": "density.md",
+    "Error against hint density: the fills, the unguided network and the recommended model": "density.md",
     "Upstream weights: PatchmatchNet from DTU, fine-tuned with guidance": "pretrained.md",
     "Every pixel at native size: the in-memory estimator on the HoloLens test keyframes": "density.md",
     "Fused point clouds at native size: every HoloLens test frame": "density.md",

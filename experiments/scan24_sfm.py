@@ -15,13 +15,14 @@ One command::
 ``--compare LABEL=NAME:HxW ...`` instead draws earlier runs in one picture, a labelled row each
 (``scan24_compare.png``). The picture of docs/RESULTS.md::
 
-    python experiments/scan24_sfm.py                                  # the packaged guided model, 288x384
+    python experiments/scan24_sfm.py --size 576x768 --name guided576     # the packaged recommended model
     python experiments/scan24_sfm.py --ckpt mvg/checkpoints/patchmatchnet-dtu.pt --guidance none \
         --size 576x768 --name dtu-unguided
-    python experiments/scan24_sfm.py --ckpt checkpoints/patchmatchnet-fmvg-dtu.pt --size 576x768 --name dtu-fmvg
-    python experiments/scan24_sfm.py --compare "packaged guided model (mvg demo's), fmvg SfM hints, 288x384=guided:288x384" \
-        "upstream DTU PatchmatchNet, unguided, 576x768=dtu-unguided:576x768" \
-        "DTU PatchmatchNet fine-tuned with fmvg hints, fmvg SfM hints, 576x768=dtu-fmvg:576x768"
+    python experiments/scan24_sfm.py --compare \
+        "recommended model (mvg/checkpoints/recommended.pt), fmvg SfM hints, 576x768=guided576:576x768" \
+        "upstream DTU PatchmatchNet, unguided, 576x768=dtu-unguided:576x768"
+
+(each run also writes ``scan24_sfm_NAME.png`` with the hints; the docs keep only the comparison).
 """
 
 from __future__ import annotations
