@@ -6,7 +6,8 @@ the configuration stored in the file: the network (the first network name of its
 the hint mode (the first word of the third), every option the README names for the file as
 `` `name=value` `` (in its row, or in a section headed by the file's name; ``a.b=value`` is option
 ``b`` of the inner network ``a`` of a composite), and the files a composite's halves are
-("`X.pt` for samples with hints, `Y.pt` for samples without": the same network spec and weights).
+("`X.pt` for samples with hints, `Y.pt` for samples without") and the file a wrapper's network is
+("the network of `X.pt`"): the same network spec and weights.
 One name per file: no two shipped files hold the same bytes. The last tests drift the README and
 see the check fail.
 """
@@ -36,6 +37,7 @@ NETWORK_NAMES = {
     "GuideNet": "guidenet",
     "fallback": "fallback",
     "hint blend": "hint_blend",
+    "hint pipeline": "hint_pipeline",
 }
 HINT_MODES = ("none", "g", "mvg", "fmvg")
 
@@ -154,15 +156,26 @@ def problems(text: str, files: Mapping[str, Path]) -> list[str]:
                 found.append(f"{name}: the README names {key}={value}, the file holds {got!r}")
         halves = re.search(r"`([\w.-]+\.pt)` for samples with hints, `([\w.-]+\.pt)` for samples without", cells[1])
         if halves:
-            inner = option(spec, ["network"]) if spec["name"] == "hint_blend" else spec
-            prefix = "network." if spec["name"] == "hint_blend" else ""
             for half, source in zip(("guided", "unguided"), halves.groups()):
-                theirs = stored(files[source])
-                if option(inner, [f"{half}_model"]) != theirs["model"]:
-                    found.append(f"{name}: its {half} network is not the network of {source}")
-                weights = {k[len(f"{prefix}{half}_net.") :]: v for k, v in ckpt["state_dict"].items() if k.startswith(f"{prefix}{half}_net.")}
-                if weights.keys() != theirs["state_dict"].keys() or not all(torch.equal(weights[k], v) for k, v in theirs["state_dict"].items()):
-                    found.append(f"{name}: its {half} network's weights are not those of {source}")
+                found += _same_network(name, ckpt, (f"{half}_model", f"{half}_net"), source, stored(files[source]), f"{half} network")
+        inner = re.search(r"the network of `([\w.-]+\.pt)`", cells[1])
+        if inner:
+            found += _same_network(name, ckpt, ("network", "network"), inner[1], stored(files[inner[1]]), "network")
+    return found
+
+
+def _same_network(
+    name: str, ckpt: Mapping[str, Any], keys: tuple[str, str], source: str, theirs: Mapping[str, Any], what: str
+) -> list[str]:
+    """Whether the inner network of checkpoint ``ckpt`` (``keys``: its spec's option and its weights'
+    prefix) is the network of ``source`` (spec and weights); ``what`` names it in the messages."""
+    found = []
+    if option(ckpt["model"], [keys[0]]) != theirs["model"]:
+        found.append(f"{name}: its {what} is not the network of {source}")
+    prefix = f"{keys[1]}."
+    weights = {k[len(prefix) :]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
+    if weights.keys() != theirs["state_dict"].keys() or not all(torch.equal(weights[k], v) for k, v in theirs["state_dict"].items()):
+        found.append(f"{name}: its {what}'s weights are not those of {source}")
     return found
 
 
@@ -192,12 +205,13 @@ def _drifted(old: str, new: str) -> list[str]:
     [
         ("but one: `propagate_initial=true`", "but one: `propagate_initial=false`", "patchmatchnet-fmvg-dtu.pt: the README names propagate_initial=false, the file holds True"),
         ("and mvg's own `pose_inverse=rigid`", "and `pose_inverse=general`", "patchmatchnet-fmvg-dtu.pt: the README names pose_inverse=general, the file holds 'rigid'"),
-        ("`prior=bilateral_mvs`", "`prior=bilateral`", "recommended.pt: the README names prior=bilateral, the file holds 'bilateral_mvs'"),
-        ("`unguided_model.pose_inverse=general`", "`unguided_model.pose_inverse=rigid`", "recommended.pt: the README names unguided_model.pose_inverse=rigid, the file holds 'general'"),
+        ("`fill=bilateral`", "`fill=plane`", "recommended.pt: the README names fill=plane, the file holds 'bilateral'"),
+        ("`hidden=32`", "`hidden=64`", "recommended.pt: the README names hidden=64, the file holds 32"),
         ("`recommended.pt` (in `mvg/checkpoints/`)", "`recommended.pt`", "recommended.pt: the row says it is in checkpoints/"),
         ("| `ucsnet-fmvg.pt` | UCSNet | fmvg, 3 %", "| `ucsnet-fmvg.pt` | MVSNet | fmvg, 3 %", "ucsnet-fmvg.pt: the row names the network 'mvsnet', the file holds 'ucsnet'"),
         ("| `mvsnet-none.pt` | MVSNet | none |", "| `mvsnet-none.pt` | MVSNet | fmvg |", "mvsnet-none.pt: the row says hints 'fmvg', the file holds 'none'"),
-        ("`patchmatchnet-fmvg-dtu-robust.pt` for samples with hints", "`patchmatchnet-fmvg-dtu.pt` for samples with hints", "recommended.pt: its guided network's weights are not those of patchmatchnet-fmvg-dtu.pt"),
+        ("the network of `patchmatchnet-dtu.pt`", "the network of `patchmatchnet-fmvg-dtu.pt`", "recommended.pt: its network is not the network of patchmatchnet-fmvg-dtu.pt"),
+        ("`mvsnet-fallback.pt` | fallback (`mvg fallback`) of two MVSNets", "`mvsnet-fallback.pt` | fallback (`mvg fallback`) of two MVSNets, `mvsnet-none.pt` for samples with hints, `mvsnet-fmvg.pt` for samples without", "mvsnet-fallback.pt: its guided network is not the network of mvsnet-none.pt"),
         ("| `cas_mvsnet-none.pt` |", "| `cas_mvsnet-nothing.pt` |", "cas_mvsnet-none.pt: shipped, but has no row"),
     ],
 )
