@@ -16,7 +16,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments"
-SLOT = "Against interpolation and the upstream weights"
+SLOT = "Guided depth against the fills and the unguided network"
 
 
 @pytest.fixture(scope="module")
@@ -98,5 +98,5 @@ def test_the_pages_speak_of_results_not_of_working_history(runner):
     import density_sweep
     import pretrained
 
-    texts = [density_sweep.SECTION, density_sweep.FULL_SECTION, density_sweep.FINDINGS, pretrained.NOTE, *runner.RESULT_PAGES]
+    texts = [density_sweep.SECTION, density_sweep.FULL_SECTION, density_sweep.SUMMARY, pretrained.NOTE, *runner.RESULT_PAGES]
     assert not [text for text in texts if HISTORY.search(text)]
