@@ -363,8 +363,10 @@ on the real Middlebury stereo pairs, 0.74x at 0.02 % and 0.66x at 0.05 % on the 
 where the fill and the network are level; with sensor-like hints 0.46-0.56x at 3 %. Two cells miss:
 the HoloLens test part at 10 % (0.0158 against the raw bilateral fill's 0.0157, 1.01x) and the synthetic
 scenes' scan lines at 3 % (0.1175 against interpolation's 0.1119, 1.05x: between scan lines a Delaunay
-interpolation beats the plane fits, and interpolating costs more per frame than the network, so it is
-not a candidate). The network's share is the gap between the `fill only` row (the same model without
+interpolation beats the plane fits; as a fourth candidate of the chooser, trained the same way, it
+took that cell to 0.78x but the HoloLens ones at 3 % and 10 % to 1.02x and 1.05x, so it is not one).
+Retraining the chooser with the same script and table moves a cell by up to 0.0015 (the training's
+float sums are not bit-reproducible across runs). The network's share is the gap between the `fill only` row (the same model without
 its network) and the model: at 0.02 % 0.508 -> 0.311 on Middlebury, 0.481 -> 0.180 on the synthetic
 scenes, 0.332 -> 0.281 on ICL-NUIM, 0.554 -> 0.541 on HoloLens, where the DTU network is far from its
 training domain (0.840 alone). The hints' share is the gap between the `unguided` row (the same model
