@@ -1,8 +1,9 @@
-"""Speed of the recommended model's hint-density features (``mvg.models.blend.hint_density``): the
+"""Speed of the hint blend's hint-density features (``mvg.models.blend.hint_density``): the
 windowed hint fraction by integer prefix sums (``window_fraction``) against torch's
 ``avg_pool2d`` (the previous implementation, the baseline), measured in the same rounds, and the
-whole forward of the recommended model (``DepthEstimator.from_checkpoint()`` on a generated
-4-view scene) with either. Outputs are checked equal to the bit first.
+whole forward of a hint blend around the packaged DTU PatchmatchNet (``mvg blend``'s model, its
+head as built, through :class:`mvg.infer.DepthEstimator` on a generated 4-view scene) with either.
+Outputs are checked equal to the bit first.
 
     python bench/blend_head.py [--repeat 5] [--sizes 384x544,1184x1600] [--threads 2]
 """
@@ -55,7 +56,11 @@ def forward(height: int, width: int, repeat: int) -> None:
 
     scene = generate_scene(0, num_views=4, height=height, width=width)
     sparse = sample_hints(scene.depths, 0.03, seed=0)
-    estimator = DepthEstimator.from_checkpoint(device="cpu")
+    from mvg.compose import blend_from_checkpoint
+    from mvg.packaged import DEMO_CHECKPOINTS, packaged_checkpoint
+
+    model, _ = blend_from_checkpoint(packaged_checkpoint(DEMO_CHECKPOINTS["none"]), prior="bilateral")
+    estimator = DepthEstimator(model.eval(), guidance="fmvg", device="cpu", num_views=4)
 
     def run():
         return estimator(scene.images, scene.intrinsics, scene.cam_from_world, sparse).depth
@@ -70,7 +75,7 @@ def forward(height: int, width: int, repeat: int) -> None:
         rounds.append((old, seconds(run)))
     ratio = statistics.median(r[1] / r[0] for r in rounds)
     print(
-        f"  {height}x{width} recommended forward: with avg_pool2d {statistics.median(r[0] for r in rounds):6.2f} s, "
+        f"  {height}x{width} blend forward: with avg_pool2d {statistics.median(r[0] for r in rounds):6.2f} s, "
         f"with prefix sums {statistics.median(r[1] for r in rounds):6.2f} s, {ratio:.3f}x"
     )
 
