@@ -1,11 +1,11 @@
 """Speed of the bilateral hint fill: the Rust core (:func:`mvg.hints.bilateral_fill`) against
-the numpy + scipy implementation it replaced (``tests/bilateral_reference.py`` with ``ties=0``,
-the session-9 code), measured in the same run.
+the numpy + scipy implementation it replaced (``tests/bilateral_reference.py`` with ``ties=0``),
+measured in the same run.
 
 Frames: one view of a procedural scene (:func:`mvg.data.synth.generate_scene`, its image and exact
 depth) at each ``--sizes`` (default the HoloLens evaluation size 352x512 and ICL-NUIM's 480x640),
 hints drawn at each ``--densities`` (fraction of pixels, uniform); the fill with the image alone
-(``mvg.fills.BILATERAL``) and with the depth, scaled by 1.2, as a guide (the recommended model's
+(``mvg.fills.BILATERAL``, the recommended model's) and with the depth, scaled by 1.2, as a guide (the hint blend's
 ``mvg.fills.BILATERAL_MVS``). The calls are timed in rounds (one of each per round), so all
 numbers of a frame come from the same stretch of machine load; each time is the median over the
 rounds and each ratio the median of the per-round ratios. Outputs are checked against the
