@@ -7,7 +7,7 @@ differs from the reference's ground-truth depth by more than 2 % (pixels without
 are not judged). Printed per method: density (fraction of pixels with a hint), bad fraction,
 and for the filters the share of the aggregated bad hints removed and of the good ones kept.
 
-Target (issue 2): the clean filter removes >= 80 % of the bad aggregated hints and keeps
+Target: the clean filter removes >= 80 % of the bad aggregated hints and keeps
 >= 97 % of the good ones. Also printed: the filter's occlusion (angle) test alone, the share
 of the bad hints lying in front of / behind the truth that each removes, and with ``--curve``
 the trade-off of the surface test's tolerance (``mvg.hints.SURFACE_TEST``).

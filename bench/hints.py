@@ -16,9 +16,9 @@ aggregation + angle test, aggregation + full filter (angle and surface tests), a
 aggregation + full filter on 2 threads. The calls are timed in rounds (one of each per round),
 so all of a scene's numbers come from the same stretch of machine load (printed, with the load
 average); each is the median over the rounds, and each ratio the median of the per-round
-ratios. Targets: (aggregation + filter) / aggregation alone <= 2 on every scene (issue 3), and
-on the consistent scene at 512x640 aggregation + filter within 3x of the copy (issue 2; also
-printed for the angle test alone, the filter issue 2 specified, before the surface test).
+ratios. Targets: (aggregation + filter) / aggregation alone <= 2 on every scene, and on the
+consistent scene at 512x640 aggregation + filter within 3x of the copy (also printed for the
+angle test alone, the occlusion filter's first form, before the surface test was added).
 
     python bench/hints.py [--repeat 20] [--sizes 512x640,1200x1600]
         [--scenes consistent,disagreeing,hololens,icl-nuim] [--no-reference]
@@ -303,9 +303,9 @@ def main(argv: list[str] | None = None) -> int:
             results.append((label, ratio, ratio <= 2.0))
             if name == "consistent" and size == (512, 640):
                 hit = to_copy <= 3.0
-                results.append((f"{label}: aggregation + filter / copy <= 3 (issue 2)", to_copy, hit))
-                # Issue 2 set it for its filter, the angle test (the surface test came later).
-                results.append((f"{label}:   with the angle test alone (issue 2's filter)", angle_to_copy,
+                results.append((f"{label}: aggregation + filter / copy <= 3", to_copy, hit))
+                # The 3x target was set for the angle test alone (the surface test came later).
+                results.append((f"{label}:   with the angle test alone", angle_to_copy,
                                 angle_to_copy <= 3.0))
     print("\nsummary (one thread):")
     for label, ratio, hit in results:
