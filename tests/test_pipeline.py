@@ -20,13 +20,12 @@ import torch.nn.functional as F
 from mvg.checkpoint import load_model, save_checkpoint
 from mvg.fills import fill_hints, reject_outliers
 from mvg.models import build_model
+from mvg.models.common import box_area, box_sum
 from mvg.models.pipeline import (
     CANDIDATES,
     FEATURES,
     WINDOWS,
     HintPipeline,
-    box_area,
-    box_sum,
     choice_features,
     chooser_loss,
     right_labels,

@@ -44,7 +44,7 @@ from torch import nn
 
 from mvg.fills import PLANE, fill_hints, push_pull_fill, reject_outliers
 from mvg.models.base import MVSModel, check_batch
-from mvg.models.common import masked_log_l1
+from mvg.models.common import box_area, box_sum, masked_log_l1
 from mvg.models.fallback import HintFallback
 from mvg.models.layers import ConvBnReLU
 from mvg.models.networks import NETWORKS, wrap_network
@@ -79,22 +79,8 @@ def window_fraction(valid: torch.Tensor, window: int) -> torch.Tensor:
     pixel (clipped to the image), float32: ``avg_pool2d(valid, window, stride=1, padding=window // 2,
     count_include_pad=False)`` to the bit, from integer prefix sums (count and size are exact
     integers, so one correctly rounded division), in O(1) per pixel instead of O(window^2)."""
-    if window < 1 or window % 2 == 0:
-        raise ValueError(f"window: expected an odd number of pixels >= 1, got {window}")
-    r = window // 2
-    height, width = valid.shape[-2:]
-    counts = valid.to(torch.int32)
-    sums = F.pad(counts, (r + 1, r)).cumsum(-1)
-    sums = sums[..., window:] - sums[..., :-window]
-    sums = F.pad(sums, (0, 0, r + 1, r)).cumsum(-2)
-    sums = sums[..., window:, :] - sums[..., :-window, :]
-
-    def inside(n: int) -> torch.Tensor:
-        i = torch.arange(n, device=valid.device)
-        return (i + r).clamp(max=n - 1) - (i - r).clamp(min=0) + 1
-
-    area = inside(height)[:, None] * inside(width)[None, :]
-    return sums.float() / area.float()
+    sums = box_sum(valid.to(torch.int32), window)
+    return sums.float() / box_area(valid.shape[-2], valid.shape[-1], window, sums).float()
 
 
 class BlendHead(nn.Module):

@@ -1,4 +1,4 @@
-"""Depth regression, confidence, hypotheses and losses shared by the networks."""
+"""Depth regression, confidence, hypotheses, losses and box sums shared by the networks."""
 
 from __future__ import annotations
 
@@ -6,6 +6,44 @@ from collections.abc import Mapping
 
 import torch
 import torch.nn.functional as F
+
+
+def box_sum(x: torch.Tensor, window: int) -> torch.Tensor:
+    """Sum of ``x`` ``[B, C, H, W]`` over the ``window x window`` box around each pixel (the box
+    clipped to the image), from prefix sums: O(1) per pixel whatever the window. Integer input is
+    summed exactly (int64); floating-point input in float64 (float32 on ``mps``, which has none).
+
+    Returns:
+        ``[B, C, H, W]`` in ``x``'s dtype (int64 for integer input).
+    """
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"window: expected an odd number of pixels >= 1, got {window}")
+    if x.dim() != 4:
+        raise ValueError(f"x: expected [B, C, H, W], got {list(x.shape)}")
+    r = window // 2
+    if x.is_floating_point():
+        # float64 prefix sums: float32 loses digits over a 512-pixel row
+        wide = torch.float32 if x.device.type == "mps" else torch.float64
+        out_dtype = x.dtype
+    else:
+        wide = out_dtype = torch.int64
+    sums = F.pad(x.to(wide), (r + 1, r)).cumsum(-1)
+    sums = sums[..., window:] - sums[..., :-window]
+    sums = F.pad(sums, (0, 0, r + 1, r)).cumsum(-2)
+    sums = sums[..., window:, :] - sums[..., :-window, :]
+    return sums.to(out_dtype)
+
+
+def box_area(height: int, width: int, window: int, like: torch.Tensor) -> torch.Tensor:
+    """``[H, W]`` number of pixels of each clipped ``window`` box (:func:`box_sum` of ones), in
+    ``like``'s dtype and device."""
+    r = window // 2
+
+    def inside(n: int) -> torch.Tensor:
+        i = torch.arange(n, device=like.device)
+        return (i + r).clamp(max=n - 1) - (i - r).clamp(min=0) + 1
+
+    return (inside(height)[:, None] * inside(width)[None, :]).to(like.dtype)
 
 
 def uniform_hypotheses(depth_min: torch.Tensor, depth_max: torch.Tensor, num_depths: int) -> torch.Tensor:
@@ -142,6 +180,8 @@ def stage_loss(
 
 
 __all__ = [
+    "box_area",
+    "box_sum",
     "masked_log_l1",
     "masked_smooth_l1",
     "photometric_confidence",

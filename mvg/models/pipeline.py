@@ -44,6 +44,7 @@ from torch import nn
 
 from mvg.fills import FILLS, fill_hints, reject_outliers
 from mvg.models.base import MVSModel, check_batch
+from mvg.models.common import box_area, box_sum
 from mvg.models.networks import NETWORKS, wrap_network
 from mvg.modulation import GuidanceConfig
 
@@ -72,38 +73,6 @@ FEATURES: tuple[str, ...] = (
     *(f"dropped_{w}" for w in WINDOWS[:-1]),
     "fill_vs_raw_fill",
 )
-
-
-def box_sum(x: torch.Tensor, window: int) -> torch.Tensor:
-    """Sum of ``x`` ``[B, C, H, W]`` over the ``window x window`` box around each pixel (the box
-    clipped to the image), from prefix sums in float64: O(1) per pixel whatever the window.
-
-    Returns:
-        ``[B, C, H, W]`` in ``x``'s dtype.
-    """
-    if window < 1 or window % 2 == 0:
-        raise ValueError(f"window: expected an odd number of pixels >= 1, got {window}")
-    if x.dim() != 4:
-        raise ValueError(f"x: expected [B, C, H, W], got {list(x.shape)}")
-    r = window // 2
-    # float64 prefix sums (float32 loses digits over a 512-pixel row); mps has no float64.
-    wide = torch.float32 if x.device.type == "mps" else torch.float64
-    sums = F.pad(x.to(wide), (r + 1, r)).cumsum(-1)
-    sums = sums[..., window:] - sums[..., :-window]
-    sums = F.pad(sums, (0, 0, r + 1, r)).cumsum(-2)
-    sums = sums[..., window:, :] - sums[..., :-window, :]
-    return sums.to(x.dtype)
-
-
-def box_area(height: int, width: int, window: int, like: torch.Tensor) -> torch.Tensor:
-    """``[H, W]`` number of pixels of each clipped ``window`` box (``box_sum`` of ones)."""
-    r = window // 2
-
-    def inside(n: int) -> torch.Tensor:
-        i = torch.arange(n, device=like.device)
-        return (i + r).clamp(max=n - 1) - (i - r).clamp(min=0) + 1
-
-    return (inside(height)[:, None] * inside(width)[None, :]).to(like.dtype)
 
 
 def _gradient(x: torch.Tensor) -> torch.Tensor:
@@ -434,8 +403,6 @@ __all__ = [
     "WINDOWS",
     "Chooser",
     "HintPipeline",
-    "box_area",
-    "box_sum",
     "choice_features",
     "chooser_loss",
     "right_labels",
