@@ -62,13 +62,19 @@ def fallback_run_config(
     return wrapper_run_config(guided_run, model, out, freeze=["unguided_net"])
 
 
+def _around_checkpoint(cls: type[MVSModel], path: str | Path, options: Mapping[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """A ``cls`` (a model with a ``network`` spec and submodule) around the network of checkpoint
+    ``path``, its weights loaded, the rest fresh; and that checkpoint."""
+    ckpt = load_checkpoint(path)
+    model: Any = cls(cls.Config(network=ckpt["model"], **options))  # type: ignore[attr-defined]
+    restore_model(model.network, ckpt, path=path)
+    return model, ckpt
+
+
 def blend_from_checkpoint(path: str | Path, **options: Any) -> tuple[HintBlend, dict[str, Any]]:
     """A :class:`mvg.models.blend.HintBlend` around the network of checkpoint ``path`` (its weights
     loaded, the head fresh), and that checkpoint. ``options``: other ``HintBlend.Config`` fields."""
-    ckpt = load_checkpoint(path)
-    model = HintBlend(HintBlend.Config(network=ckpt["model"], **options))
-    restore_model(model.network, ckpt, path=path)
-    return model, ckpt
+    return _around_checkpoint(HintBlend, path, options)
 
 
 def blend_run_config(network_run: Mapping[str, Any] | None, model: HintBlend, out: str | Path) -> dict[str, Any] | None:
@@ -81,10 +87,7 @@ def pipeline_from_checkpoint(path: str | Path, **options: Any) -> tuple[HintPipe
     """A :class:`mvg.models.pipeline.HintPipeline` around the network of checkpoint ``path`` (its
     weights loaded, the chooser fresh), and that checkpoint. ``options``: other
     ``HintPipeline.Config`` fields."""
-    ckpt = load_checkpoint(path)
-    model = HintPipeline(HintPipeline.Config(network=ckpt["model"], **options))
-    restore_model(model.network, ckpt, path=path)
-    return model, ckpt
+    return _around_checkpoint(HintPipeline, path, options)
 
 
 __all__ = [
