@@ -56,11 +56,12 @@ def synth_root() -> Path:
     return Path(synth256())
 
 
-def set_config(name: str, condition: str) -> tuple[DataConfig, int]:
-    """``(DataConfig, stride)`` of set ``name`` under hint ``condition``: every ``stride``-th sample."""
+def set_config(name: str, condition: str, seed: int = SEED) -> tuple[DataConfig, int]:
+    """``(DataConfig, stride)`` of set ``name`` under hint ``condition`` with hint ``seed``: every
+    ``stride``-th sample."""
     density, options = CONDITIONS[condition]
     guidance = "fmvg" if density > 0 else "none"
-    common = {"guidance": guidance, "density": density, "seed": SEED}
+    common = {"guidance": guidance, "density": density, "seed": seed}
     if name.startswith("hololens"):
         part = "test" if name == "hololens" else "finetune"
         frames = {"keyframes": HOLOLENS_KEYFRAMES, "frames": HOLOLENS_PARTS[part]}
@@ -78,16 +79,16 @@ def set_config(name: str, condition: str) -> tuple[DataConfig, int]:
     raise ValueError(f"set: unknown {name!r}")
 
 
-def dataset(name: str, condition: str):
+def dataset(name: str, condition: str, seed: int = SEED):
     """The samples of set ``name`` under ``condition`` (a Subset with the set's stride)."""
-    config, stride = set_config(name, condition)
+    config, stride = set_config(name, condition, seed)
     data = build_dataset(config, split="test")
     return Subset(data, range(0, len(data), stride))
 
 
-def batches(name: str, condition: str) -> Iterator[tuple[int, dict[str, Any]]]:
-    """``(index, batch of one sample)`` of set ``name`` under ``condition``."""
-    data = dataset(name, condition)
+def batches(name: str, condition: str, seed: int = SEED) -> Iterator[tuple[int, dict[str, Any]]]:
+    """``(index, batch of one sample)`` of set ``name`` under ``condition`` with hint ``seed``."""
+    data = dataset(name, condition, seed)
     for index in range(len(data)):
         yield index, default_collate([data[index]])
 

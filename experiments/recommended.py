@@ -49,18 +49,8 @@ EXPORT = REPO / "mvg" / "checkpoints" / "recommended.pt"
 def sample_rows(model: HintPipeline, name: str, condition: str, pixels: int) -> list[dict[str, torch.Tensor]]:
     """The table rows of set ``name`` under ``condition``: per sample, ``pixels`` random valid-GT
     pixels' features ``[N, F]``, labels ``[N, K]`` and whether the sample has hints ``[N]``."""
-    config, stride = guided_sets.set_config(name, condition)
-    import dataclasses
-
-    from torch.utils.data import Subset, default_collate
-
-    from mvg.data.datasets import build_dataset
-
-    data = build_dataset(dataclasses.replace(config, seed=TRAIN_SEED), split="test")
-    data = Subset(data, range(0, len(data), stride))
     rows = []
-    for index in range(len(data)):
-        batch = default_collate([data[index]])
+    for index, batch in guided_sets.batches(name, condition, TRAIN_SEED):
         net = guided_sets.network_outputs(model, name, index, batch)
         with torch.inference_mode():
             depths, features, has_hints = model.prepare(batch, net["depth"], net["confidence"])
