@@ -86,21 +86,10 @@ def image_metrics(
     gt_t = _as_tensor(gt, "gt")
     if pred_t.dim() != 2 or pred_t.shape != gt_t.shape:
         raise ValueError(f"pred/gt: expected two [H, W] maps of one shape, got {list(pred_t.shape)} and {list(gt_t.shape)}")
-    dtype = torch.promote_types(torch.promote_types(pred_t.dtype, gt_t.dtype), torch.float32)
-    pred_t = pred_t.to(dtype)
-    gt_t = gt_t.to(dtype)
-    valid = torch.isfinite(gt_t) & (gt_t > 0)
-    if mask is not None:
-        mask_t = _as_tensor(mask, "mask")
-        if mask_t.shape != gt_t.shape:
-            raise ValueError(f"mask: expected shape {list(gt_t.shape)}, got {list(mask_t.shape)}")
-        valid &= mask_t.to(device=gt_t.device, dtype=torch.bool)
-    count = int(valid.sum())
-    if count == 0:
+    _, pred_v, gt_v = _scored_pixels(pred_t, gt_t, mask)
+    if pred_v.numel() == 0:
         return None
-    pred_v = pred_t[valid]
-    gt_v = gt_t[valid]
-    pred_v = torch.where(torch.isfinite(pred_v), pred_v, torch.zeros_like(pred_v))
+    dtype = pred_v.dtype
     abs_err = (pred_v - gt_v).abs()
     rel_err = abs_err / gt_v
     out: dict[str, float] = {}
@@ -110,6 +99,32 @@ def image_metrics(
         out[_rel_name(t)] = float((rel_err > t).to(dtype).mean())
     out["mae"] = float(abs_err.mean())
     return out
+
+
+def _scored_pixels(
+    pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor | np.ndarray | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(valid [H,W] bool, pred [N], gt [N])``: the valid-GT pixels (finite, ``> 0``, and in
+    ``mask``) of two ``[H, W]`` maps, in a floating dtype of at least float32, with a non-finite
+    prediction counted as 0 (a large error, never a skipped pixel)."""
+    dtype = torch.promote_types(torch.promote_types(pred.dtype, gt.dtype), torch.float32)
+    pred, gt = pred.to(dtype), gt.to(dtype)
+    valid = torch.isfinite(gt) & (gt > 0)
+    if mask is not None:
+        mask_t = _as_tensor(mask, "mask")
+        if mask_t.shape != gt.shape:
+            raise ValueError(f"mask: expected shape {list(gt.shape)}, got {list(mask_t.shape)}")
+        valid &= mask_t.to(device=gt.device, dtype=torch.bool)
+    pred_v = pred[valid]
+    return valid, torch.where(torch.isfinite(pred_v), pred_v, torch.zeros_like(pred_v)), gt[valid]
+
+
+def _nonhint_mask(hints: torch.Tensor | np.ndarray | None) -> torch.Tensor | None:
+    """``[H, W]`` bool: the pixels that are not hints (finite ``> 0``), or None without hints."""
+    if hints is None:
+        return None
+    hints_t = _as_tensor(hints, "hints")
+    return ~(torch.isfinite(hints_t) & (hints_t > 0))
 
 
 def depth_metrics(
@@ -130,12 +145,7 @@ def depth_metrics(
     all_pixels = image_metrics(pred, gt)
     if all_pixels is not None:
         out.update(all_pixels)
-    if hints is None:
-        nonhint_mask = None
-    else:
-        hints_t = _as_tensor(hints, "hints")
-        nonhint_mask = ~(torch.isfinite(hints_t) & (hints_t > 0))
-    nonhint = image_metrics(pred, gt, nonhint_mask)
+    nonhint = image_metrics(pred, gt, _nonhint_mask(hints))
     if nonhint is not None:
         out.update({name + NONHINT_SUFFIX: value for name, value in nonhint.items()})
     return out
@@ -171,18 +181,11 @@ def confidence_halves(
             f"pred/confidence/gt: expected [H, W] maps of one shape, got {list(pred_t.shape)}, "
             f"{list(conf_t.shape)} and {list(gt_t.shape)}"
         )
-    dtype = torch.promote_types(torch.promote_types(pred_t.dtype, gt_t.dtype), torch.float32)
-    pred_t, gt_t = pred_t.to(dtype), gt_t.to(dtype)
-    valid = torch.isfinite(gt_t) & (gt_t > 0)
-    if hints is not None:
-        hints_t = _as_tensor(hints, "hints")
-        valid &= ~(torch.isfinite(hints_t) & (hints_t > 0))
-    count = int(valid.sum())
+    valid, pred_v, gt_v = _scored_pixels(pred_t, gt_t, _nonhint_mask(hints))
+    count = pred_v.numel()
     if count < 2:
         return {}
-    pred_v = pred_t[valid]
-    pred_v = torch.where(torch.isfinite(pred_v), pred_v, torch.zeros_like(pred_v))
-    wrong = ((pred_v - gt_t[valid]).abs() > 0.02 * gt_t[valid]).to(dtype)
+    wrong = ((pred_v - gt_v).abs() > 0.02 * gt_v).to(pred_v.dtype)
     conf_v = conf_t.to(torch.float64)[valid]
     conf_v = torch.where(torch.isfinite(conf_v), conf_v, torch.full_like(conf_v, -math.inf))
     order = torch.sort(conf_v, descending=True, stable=True).indices
