@@ -155,11 +155,17 @@ def best_fill(test_set: str, condition: str) -> tuple[str, float] | None:
     return min(cells, key=lambda c: c[1]) if cells else None
 
 
+def reference(test_set: str, condition: str) -> float | None:
+    """The better of the unguided network and the best fill in one cell (None: neither measured)."""
+    fill = best_fill(test_set, condition)
+    values = [v for v in (load("unguided", test_set, condition), None if fill is None else fill[1]) if v is not None]
+    return min(values) if values else None
+
+
 def ratio_row(test_set: str, condition: str) -> tuple[float | None, float | None]:
     """``(recommended / min(unguided, best fill), confident half / other half)``."""
-    ours, unguided, fill = load("recommended", test_set, condition), load("unguided", test_set, condition), best_fill(test_set, condition)
-    ref = [v for v in (unguided, None if fill is None else fill[1]) if v is not None]
-    ratio = None if ours is None or not ref else ours / max(min(ref), 1e-12)
+    ours, ref = load("recommended", test_set, condition), reference(test_set, condition)
+    ratio = None if ours is None or ref is None else ours / max(ref, 1e-12)
     confident = load("recommended", test_set, condition, "err_rel_0.02_confident")
     other = load("recommended", test_set, condition, "err_rel_0.02_unconfident")
     halves = None if confident is None or other is None else confident / max(other, 1e-12)
@@ -313,19 +319,13 @@ def report(test_sets: Sequence[str]) -> int:
     rows = []
     for name in [r for r in reported if r != "middlebury"]:  # the held-out Middlebury scenes stand for it here
         rows.append([f"{SET_TITLES[name]}: recommended"] + [_cell(load("recommended", name, c)) for c in guided_sets.CONDITIONS])
-        rows.append(["  min(unguided, best fill)"] + [_cell(_reference(name, c)) for c in guided_sets.CONDITIONS])
+        rows.append(["  min(unguided, best fill)"] + [_cell(reference(name, c)) for c in guided_sets.CONDITIONS])
     short.append(markdown_table(header, rows))
     short.append(f"\n![error against density](images/{PLOT.name}) {PLOT_NOTE}\n")
     short.append("What each part buys, every method, the ablations, the confidence halves, the targets and the command of "
                  "every cell: [results/density.md](results/density.md); `python experiments/density_sweep.py`.")  # fmt: skip
     write_results_section(SECTION, "\n".join(short))
     return 0
-
-
-def _reference(test_set: str, condition: str) -> float | None:
-    values = [load("unguided", test_set, condition), *(v for v in [best_fill(test_set, condition)] if v is not None)]
-    numbers = [v[1] if isinstance(v, tuple) else v for v in values if v is not None]
-    return min(numbers) if numbers else None
 
 
 def _cell(value: float | None) -> object:

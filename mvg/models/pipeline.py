@@ -284,8 +284,8 @@ class HintPipeline(MVSModel):
         """See :class:`mvg.models.base.MVSModel`; adds ``candidates [B,K,H,W]`` (each candidate's
         depth, in the order of :data:`CANDIDATES`), the same as ``network_depth``, ``fill`` and
         ``raw_fill`` ``[B,H,W]``, ``choice [B,H,W]`` (index into :data:`CANDIDATES`) and the
-        chooser's ``logits [B,K,H,W]``."""
-        check_batch(batch)
+        chooser's ``logits [B,K,H,W]`` and ``has_hints [B]`` (bool: a sample with at least one
+        cleaned hint)."""
         return self.finish(batch, self.match(batch))
 
     def finish(self, batch: Mapping[str, Any], matched: Mapping[str, Any]) -> dict[str, Any]:
@@ -313,6 +313,7 @@ class HintPipeline(MVSModel):
             candidates=depths,
             choice=choice,
             logits=logits,
+            has_hints=has_hints,
             stage_depths={**outputs.get("stage_depths", {}), "1": depth},
         )
         return outputs
@@ -372,8 +373,7 @@ class HintPipeline(MVSModel):
         if stages is None or "1" not in stages:
             raise KeyError("batch: missing key 'stages'['1'] (full-resolution ground truth, see docs/architecture.md)")
         gt, mask = stages["1"]["depth"], stages["1"]["mask"].bool()
-        has_hints = (self.batch_hints(batch) > 0).flatten(1).any(1)
-        loss = chooser_loss(outputs["logits"], list(outputs["candidates"].unbind(1)), gt, mask, has_hints)
+        loss = chooser_loss(outputs["logits"], list(outputs["candidates"].unbind(1)), gt, mask, outputs["has_hints"])
         return loss, {"loss_choice": float(loss.detach()), "loss": float(loss.detach())}
 
 
