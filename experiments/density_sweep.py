@@ -68,7 +68,7 @@ def result_path(method: str, test_set: str, condition: str) -> Path:
     return RESULTS / "density" / f"{method.replace(' ', '-')}__{test_set}-{condition}.json"
 
 
-def models(methods: Sequence[str]) -> dict[str, torch.nn.Module]:
+def models(methods: Sequence[str], net_model: torch.nn.Module) -> dict[str, torch.nn.Module]:
     """The baselines, and the recommended pipeline and its fill-only ablation if ``methods`` name
     either, in eval mode."""
     from mvg.baselines import build_baseline
@@ -81,7 +81,7 @@ def models(methods: Sequence[str]) -> dict[str, torch.nn.Module]:
     recommended, _ = load_model(RECOMMENDED, "cpu")
     if not isinstance(recommended, HintPipeline):
         raise TypeError(f"{RECOMMENDED}: expected a hint_pipeline checkpoint, got {recommended.name}")
-    cached = guided_sets.pipeline_for_cache().network.state_dict()
+    cached = net_model.network.state_dict()
     if any(not torch.equal(v, cached[k]) for k, v in recommended.network.state_dict().items()):
         raise ValueError(f"{RECOMMENDED}: its network is not the cached one (guided_sets.pipeline_for_cache)")
     fill_only = HintPipeline(HintPipeline.Config(**{**recommended.config.__dict__, "candidates": ["fill", "raw fill"]}))
@@ -393,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
             for path in (RESULTS / "density").glob(f"{method.replace(' ', '-')}__*.json"):
                 path.unlink()
         net_model = guided_sets.pipeline_for_cache()
-        built = models(args.methods)
+        built = models(args.methods, net_model)
         for name in args.sets:
             for condition in args.conditions:
                 evaluate_cells(name, condition, args.methods, net_model, built)
