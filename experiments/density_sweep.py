@@ -70,7 +70,7 @@ def result_path(method: str, test_set: str, condition: str) -> Path:
 
 def models(methods: Sequence[str], net_model: torch.nn.Module) -> dict[str, torch.nn.Module]:
     """The baselines, and the recommended pipeline and its fill-only ablation if ``methods`` name
-    either, in eval mode."""
+    either, in eval mode; the recommended model's network must be ``net_model``'s (the cache's)."""
     from mvg.baselines import build_baseline
     from mvg.checkpoint import load_model
     from mvg.models.pipeline import HintPipeline
